@@ -323,6 +323,11 @@ class PacketReader:
         self.bad_checksum = 0
         self.dropped_bytes = 0
 
+    @property
+    def buffered(self) -> int:
+        """Bytes held back waiting for the rest of a packet (never more than one packet)."""
+        return len(self._buf)
+
     def reset(self) -> None:
         """Forget any partial packet (after a reconnect)."""
         self._buf.clear()
@@ -1388,6 +1393,11 @@ class P2osConnection:
     def request_aux(self, count: int, aux: int = 1) -> bool:
         """Ask for up to ``count`` (1-200) buffered AUX bytes as SERAUX; 0 flushes the buffer."""
         return self.send(command(Cmd.GETAUX if aux == 1 else Cmd.GETAUX2, max(0, min(200, count))))
+
+    def on_aux(self, handler: Callable[[bytes], None], aux: int = 1) -> Callable[[], None]:
+        """Deliver the bytes of every SERAUX packet from AUX ``aux`` (camera replies)."""
+        kind = PacketType.SERAUX if aux == 1 else PacketType.SERAUX2
+        return self.subscribe((kind,), lambda payload, _stamp: handler(decode_seraux(payload).data))
 
     def _write(self, port: serial.SerialBase, data: bytes) -> None:
         with self._write_lock:
