@@ -32,6 +32,7 @@ class Role(str, Enum):
 
     PURSUER = "pursuer"
     EVADER = "evader"
+    WORLD = "world"  # the simulator's referee (announces time-outs); never a robot
 
 
 @dataclass(frozen=True, slots=True, order=True)

@@ -1,0 +1,191 @@
+"""Team messages and their msgpack codec.
+
+Every message is a msgpack map with a protocol version ``v``, a ``type``, the ``game`` id,
+the sender ``from`` (``"pursuer/1"``) and the sender's timestamp ``t`` (s; sim time in
+simulation). Decoding validates every field; anything malformed, from another game or of an
+unknown version raises :class:`MessageError`, which receivers count and drop.
+Positions are in the team frame (``frame`` = ``"team"``), metres and radians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+from agent.core.types import Pose2, RobotId
+
+PROTOCOL_VERSION = 1
+MAX_MESSAGE_BYTES = 1 << 20
+
+
+class MessageError(ValueError):
+    """A received payload is not a valid message of this protocol."""
+
+
+@dataclass(frozen=True, slots=True)
+class RobotState:
+    """A robot's own estimate of itself, published every tick.
+
+    ``phase`` is what the robot is doing (search, pursue, flee, idle, stopped); ``target`` the
+    point it drives to; ``visited`` the indices of search waypoints it has covered.
+    """
+
+    sender: RobotId
+    stamp_s: float
+    pose: Pose2
+    v_mps: float
+    w_radps: float
+    phase: str
+    target: tuple[float, float] | None = None
+    visited: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class EvaderReport:
+    """What one pursuer's camera saw this frame: the evader (with covariance) or nothing.
+
+    Non-detections matter too (they clear belief), so ``position`` is None when the evader was
+    not seen; ``observer`` and the camera's ``fov_rad``/``range_m``/``pan_rad`` describe the
+    footprint that was looked at.
+    """
+
+    sender: RobotId
+    stamp_s: float
+    observer: Pose2
+    position: tuple[float, float] | None
+    covariance: tuple[float, float, float, float] | None = None
+    pan_rad: float = 0.0
+    fov_rad: float = math.radians(60.0)
+    range_m: float = 8.0
+
+
+@dataclass(frozen=True, slots=True)
+class GameOver:
+    """The game has ended; every robot stops where it is.
+
+    ``reason`` is ``capture``, ``timeout`` or ``abort``; ``captured_by`` names the pursuer
+    within r_s (None unless captured); ``distance_m`` is the announcer's measured distance.
+    """
+
+    sender: RobotId
+    stamp_s: float
+    reason: str
+    captured_by: RobotId | None = None
+    distance_m: float | None = None
+
+
+Message = RobotState | EvaderReport | GameOver
+_PHASES = ("search", "pursue", "flee", "idle", "stopped", "wander")
+_REASONS = ("capture", "timeout", "abort")
+
+
+def encode(msg: Message, game: str) -> bytes:
+    """Serialize a message for ``game``."""
+    head: dict[str, Any] = {"v": PROTOCOL_VERSION, "game": game, "from": str(msg.sender), "t": msg.stamp_s}
+    if isinstance(msg, RobotState):
+        body: dict[str, Any] = {
+            "type": "state",
+            "pose": [msg.pose.x_m, msg.pose.y_m, msg.pose.theta_rad],
+            "vel": [msg.v_mps, msg.w_radps],
+            "phase": msg.phase,
+            "target": list(msg.target) if msg.target is not None else None,
+            "visited": list(msg.visited),
+            "frame": "team",
+        }
+    elif isinstance(msg, EvaderReport):
+        body = {
+            "type": "evader",
+            "observer": [msg.observer.x_m, msg.observer.y_m, msg.observer.theta_rad],
+            "pos": list(msg.position) if msg.position is not None else None,
+            "cov": list(msg.covariance) if msg.covariance is not None else None,
+            "cam": [msg.pan_rad, msg.fov_rad, msg.range_m],
+            "frame": "team",
+        }
+    else:
+        body = {
+            "type": "game_over",
+            "reason": msg.reason,
+            "by": str(msg.captured_by) if msg.captured_by is not None else None,
+            "dist": msg.distance_m,
+        }
+    return msgpack.packb(head | body, use_bin_type=True)
+
+
+def _num(d: dict[str, Any], key: str) -> float:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise MessageError(f"field {key!r} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _vec(d: dict[str, Any], key: str, n: int, optional: bool = False) -> tuple[float, ...] | None:
+    v = d.get(key)
+    if v is None and optional:
+        return None
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise MessageError(f"field {key!r} must be a list of {n} numbers, got {v!r}")
+    return tuple(_num({"x": x}, "x") for x in v)
+
+
+def _robot(text: Any, key: str) -> RobotId:
+    if not isinstance(text, str):
+        raise MessageError(f"field {key!r} must name a robot, got {text!r}")
+    try:
+        return RobotId.parse(text)
+    except ValueError as e:
+        raise MessageError(f"field {key!r}: {text!r} is not a robot id") from e
+
+
+def decode(payload: bytes, game: str) -> Message:
+    """Parse and validate one message for ``game``; raises :class:`MessageError`."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"message of {len(payload)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        d = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types on garbage
+        raise MessageError(f"not msgpack: {e}") from e
+    if not isinstance(d, dict):
+        raise MessageError("message must be a map")
+    if d.get("v") != PROTOCOL_VERSION:
+        raise MessageError(f"unsupported protocol version {d.get('v')!r}")
+    if d.get("game") != game:
+        raise MessageError(f"message for game {d.get('game')!r}, not {game!r}")
+    sender = _robot(d.get("from"), "from")
+    t = _num(d, "t")
+    kind = d.get("type")
+    if kind == "state":
+        x, y, th = _vec(d, "pose", 3)  # type: ignore[misc]
+        v, w = _vec(d, "vel", 2)  # type: ignore[misc]
+        phase = d.get("phase")
+        if phase not in _PHASES:
+            raise MessageError(f"unknown phase {phase!r}")
+        target = _vec(d, "target", 2, optional=True)
+        visited = d.get("visited", [])
+        if not isinstance(visited, list) or not all(
+            isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in visited
+        ):
+            raise MessageError("field 'visited' must be a list of non-negative ints")
+        return RobotState(sender, t, Pose2(x, y, th), v, w, phase, target, tuple(visited))  # type: ignore[arg-type]
+    if kind == "evader":
+        ox, oy, oth = _vec(d, "observer", 3)  # type: ignore[misc]
+        pos = _vec(d, "pos", 2, optional=True)
+        cov = _vec(d, "cov", 4, optional=True)
+        pan, fov, rng = _vec(d, "cam", 3)  # type: ignore[misc]
+        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng)  # type: ignore[arg-type]
+    if kind == "game_over":
+        reason = d.get("reason")
+        if reason not in _REASONS:
+            raise MessageError(f"unknown game-over reason {reason!r}")
+        by = d.get("by")
+        dist = d.get("dist")
+        return GameOver(
+            sender,
+            t,
+            reason,
+            _robot(by, "by") if by is not None else None,
+            _num(d, "dist") if dist is not None else None,
+        )
+    raise MessageError(f"unknown message type {kind!r}")

@@ -1,0 +1,223 @@
+"""Move To Destination: shortest paths on the inflated known map and a path follower.
+
+The planner works on a coarse grid (``planning_resolution_m``, 0.2 m by default) whose cells
+are traversable when their centre has at least ``radius + margin`` clearance on the fine map.
+Edges are 8-connected and weighted by length times a clearance penalty, so paths keep to the
+middle of corridors. Shortest paths come from ``scipy.sparse.csgraph.dijkstra`` (compiled,
+a few ms on a building), not a Python A*.
+
+The follower is ours: it steers toward a carrot ``lookahead_m`` ahead on the path with a
+proportional heading controller, turns in place when the heading error is large, and slows
+near the goal; the limit-cycle collision avoidance of the paper sits on top of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.ndimage import binary_dilation, distance_transform_edt
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from agent.core.types import Pose2, wrap_angle
+from agent.maps.grid import OccupancyGrid
+from agent.maps.regions import clearance_m, component_at, largest_interior_component
+
+Point = tuple[float, float]
+_DETOUR_M = 1000.0  # cost of entering an avoided disc: only when there is no way round
+
+
+@dataclass(frozen=True, slots=True)
+class PlanningGrid:
+    """The coarse traversability graph of a known map (built once per map and robot size)."""
+
+    resolution_m: float
+    origin_x_m: float
+    origin_y_m: float
+    traversable: NDArray[np.bool_]
+    reachable: NDArray[np.bool_]
+    clearance: NDArray[np.float32]
+    node_of_cell: NDArray[np.int64]
+    cell_of_node: NDArray[np.int64]
+    nearest_cell: NDArray[np.int64]
+    graph: csr_matrix
+    node_x_m: NDArray[np.float64]
+    node_y_m: NDArray[np.float64]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.traversable.shape  # type: ignore[return-value]
+
+    def node_at(self, x_m: float, y_m: float) -> int:
+        """The graph node of the reachable cell nearest to a point (points off the map clamp)."""
+        h, w = self.shape
+        r = min(max(int((y_m - self.origin_y_m) / self.resolution_m), 0), h - 1)
+        c = min(max(int((x_m - self.origin_x_m) / self.resolution_m), 0), w - 1)
+        return int(self.node_of_cell[self.nearest_cell[0, r, c], self.nearest_cell[1, r, c]])
+
+    def node_xy(self, nodes: NDArray[np.int64] | int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Centres (m) of graph nodes."""
+        return self.node_x_m[nodes], self.node_y_m[nodes]
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.cell_of_node)
+
+    def distances_from(self, points: list[Point]) -> NDArray[np.float64]:
+        """Path length (m) from the nearest of ``points`` to every node (inf if unreachable)."""
+        nodes = sorted({self.node_at(x, y) for x, y in points})
+        d = dijkstra(self.graph, directed=True, indices=nodes, min_only=True)
+        return np.asarray(d, dtype=np.float64)
+
+    def plan(
+        self, start: Point, goal: Point, avoid: tuple[tuple[float, float, float], ...] = ()
+    ) -> tuple[Point, ...]:
+        """Waypoints from start to goal (goal snapped to the nearest reachable cell).
+
+        ``avoid`` holds discs (x, y, radius in m), typically other robots, that the path must
+        go around; the start and goal cells are never blocked. Returns an empty tuple when
+        the goal is not connected to the start.
+        """
+        s, g = self.node_at(*start), self.node_at(*goal)
+        if s == g:
+            return (goal,)
+        graph = self.graph
+        if avoid:
+            xs, ys = self.node_xy(self.graph.indices)
+            blocked = np.zeros(len(xs), dtype=bool)
+            for ax, ay, ar in avoid:
+                blocked |= (xs - ax) ** 2 + (ys - ay) ** 2 < ar * ar
+            blocked &= (self.graph.indices != s) & (self.graph.indices != g)
+            graph = self.graph.copy()
+            graph.data = np.where(blocked, graph.data + _DETOUR_M, graph.data)
+        _, pred = dijkstra(graph, directed=True, indices=s, return_predecessors=True)
+        if pred[g] < 0:
+            return ()
+        nodes = [g]
+        while nodes[-1] != s:
+            nodes.append(int(pred[nodes[-1]]))
+        xs, ys = self.node_xy(np.asarray(nodes[::-1][1:], dtype=np.int64))
+        pts = list(zip(xs.tolist(), ys.tolist(), strict=True))
+        gx, gy = self.node_xy(g)
+        if math.hypot(goal[0] - float(gx), goal[1] - float(gy)) < self.resolution_m:
+            pts[-1] = goal
+        return tuple(pts)
+
+    def segment_clear(self, a: Point, b: Point) -> bool:
+        """True when every sample along a-b lies on a traversable cell."""
+        n = max(2, int(math.hypot(b[0] - a[0], b[1] - a[1]) / (0.5 * self.resolution_m)) + 1)
+        t = np.linspace(0.0, 1.0, n)
+        col = ((a[0] + (b[0] - a[0]) * t - self.origin_x_m) / self.resolution_m).astype(np.intp)
+        row = ((a[1] + (b[1] - a[1]) * t - self.origin_y_m) / self.resolution_m).astype(np.intp)
+        h, w = self.shape
+        if (row < 0).any() or (row >= h).any() or (col < 0).any() or (col >= w).any():
+            return False
+        return bool(self.traversable[row, col].all())
+
+
+def build_planning_grid(
+    grid: OccupancyGrid,
+    robot_radius_m: float,
+    margin_m: float,
+    resolution_m: float,
+    seeds: list[Point] | None = None,
+) -> PlanningGrid:
+    """Coarse traversability graph of ``grid`` for a robot of ``robot_radius_m``.
+
+    ``seeds`` are points known to be inside the operating area (robot start poses); the
+    reachable region is the component holding them, or else the largest interior component.
+    """
+    fine_clear = clearance_m(grid)
+    step = max(1, round(resolution_m / grid.resolution_m))
+    res = step * grid.resolution_m
+    h, w = fine_clear.shape[0] // step, fine_clear.shape[1] // step
+    centre = fine_clear[step // 2 :: step, step // 2 :: step][:h, :w]
+    clear = np.ascontiguousarray(centre, dtype=np.float32)
+    trav = clear > (robot_radius_m + margin_m)
+    # a robot already close to a wall must still be able to plan its way out
+    soft = clear > robot_radius_m
+    reach = largest_interior_component(trav)
+    if seeds:
+        comps = [
+            component_at(trav, int((y - grid.origin_y_m) / res), int((x - grid.origin_x_m) / res))
+            for x, y in seeds
+        ]
+        seeded = np.logical_or.reduce(comps)
+        if seeded.any():
+            reach = seeded
+    # cells with only soft clearance that touch the reachable set are usable too
+    reach = reach | (soft & binary_dilation(reach, iterations=2))
+    node_of_cell = np.full((h, w), -1, dtype=np.int64)
+    cells = np.flatnonzero(reach.ravel())
+    node_of_cell.ravel()[cells] = np.arange(len(cells))
+    rows, cols, wts = [], [], []
+    penalty = 1.0 + 2.0 * np.clip(1.0 - clear / 1.0, 0.0, 1.0)
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        r0, r1 = max(0, -dr), h - max(0, dr)
+        c0, c1 = max(0, -dc), w - max(0, dc)
+        both = reach[r0:r1, c0:c1] & reach[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+        ra, ca = np.nonzero(both)
+        ra, ca = ra + r0, ca + c0
+        rb, cb = ra + dr, ca + dc
+        length = res * math.hypot(dr, dc)
+        rows.append(node_of_cell[ra, ca])
+        cols.append(node_of_cell[rb, cb])
+        wts.append(length * 0.5 * (penalty[ra, ca] + penalty[rb, cb]))
+    n = len(cells)
+    src, dst, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+    # stored symmetric so queries can run directed (scipy symmetrizes on every undirected call)
+    graph = csr_matrix(
+        (np.concatenate([wt, wt]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+        shape=(n, n),
+    )
+    _, idx = distance_transform_edt(~reach, return_indices=True)
+    return PlanningGrid(
+        res, grid.origin_x_m, grid.origin_y_m, trav & reach, reach, clear,
+        node_of_cell, cells, np.asarray(idx, dtype=np.int64), graph,
+        grid.origin_x_m + (cells % w + 0.5) * res,
+        grid.origin_y_m + (cells // w + 0.5) * res,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class FollowerConfig:
+    """Gains of the path follower (SI units)."""
+
+    lookahead_m: float = 0.8
+    k_heading: float = 2.0
+    turn_in_place_rad: float = math.radians(60.0)
+    goal_tolerance_m: float = 0.15
+
+
+def carrot(path: tuple[Point, ...], pose: Pose2, lookahead_m: float) -> Point:
+    """The path point ``lookahead_m`` beyond the point of the path closest to ``pose``."""
+    pts = np.asarray(path, dtype=np.float64)
+    d = np.hypot(pts[:, 0] - pose.x_m, pts[:, 1] - pose.y_m)
+    i = int(np.argmin(d))
+    seg = np.hypot(np.diff(pts[i:, 0]), np.diff(pts[i:, 1]))
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    j = i + int(np.searchsorted(cum, lookahead_m))
+    j = min(j, len(pts) - 1)
+    return float(pts[j, 0]), float(pts[j, 1])
+
+
+def drive_to(pose: Pose2, target: Point, v_max: float, w_max: float, cfg: FollowerConfig,
+             stop_at_m: float = 0.0) -> tuple[float, float]:
+    """Unicycle command (v, w) that turns toward ``target`` and drives when roughly facing it.
+
+    Speed falls off within 1 m of a target that is also the goal (``stop_at_m`` > 0 stops
+    that far short of it).
+    """
+    dx, dy = target[0] - pose.x_m, target[1] - pose.y_m
+    dist = math.hypot(dx, dy)
+    err = wrap_angle(math.atan2(dy, dx) - pose.theta_rad)
+    w = max(-w_max, min(w_max, cfg.k_heading * err))
+    if abs(err) > cfg.turn_in_place_rad:
+        return 0.0, w
+    v = v_max * math.cos(err) ** 2
+    if stop_at_m > 0.0:
+        v = min(v, max(0.0, dist - stop_at_m))
+    return v, w

@@ -1,0 +1,27 @@
+"""Capture geometry of the paper (section III.B): the circle C and the capture criterion.
+
+C = q^e + r_s e^{iθ} (eq. 6). Move To Destination sends a pursuer straight at the point
+q* = q^e_{k+1} + r_s e^{iθ*} of C (eq. 10); with θ* the bearing from the evader to the
+pursuer (the paper fixes θ* by measuring range and bearing), q* is the point of C closest to
+the pursuer, so the straight segment to it is the shortest way into the safe region.
+"""
+
+from __future__ import annotations
+
+import math
+
+Point = tuple[float, float]
+
+
+def capture_point(evader: Point, pursuer: Point, radius_m: float) -> Point:
+    """Eq. (10) with θ* = bearing from the evader to the pursuer."""
+    dx, dy = pursuer[0] - evader[0], pursuer[1] - evader[1]
+    d = math.hypot(dx, dy)
+    if d < 1e-9:
+        return evader
+    return evader[0] + radius_m * dx / d, evader[1] + radius_m * dy / d
+
+
+def is_captured(evader: Point, pursuer: Point, capture_radius_m: float) -> bool:
+    """The paper's capture criterion: d <= r_s."""
+    return math.hypot(pursuer[0] - evader[0], pursuer[1] - evader[1]) <= capture_radius_m
