@@ -295,16 +295,19 @@ class TelegramReader:
     its LEN is plausible and its CRC matches, otherwise the parser moves one byte on. A
     candidate that cannot complete yet is abandoned early when a complete valid telegram
     starts inside it, so a false STX in line noise never hides the next real telegram.
-    Single ACK/NAK bytes between telegrams are reported as :class:`Telegram` markers.
+    Single ACK/NAK bytes between telegrams are reported as :class:`Telegram` markers (line
+    noise can fake one; callers treat them as hints).
 
     ``addresses`` restricts accepted address bytes (the driver accepts only replies from its
-    LMS, the emulator only telegrams to it); None accepts any.
+    LMS, the emulator only telegrams to it); None accepts any. Valid telegrams to other
+    addresses are skipped whole and counted in ``foreign_telegrams``.
     """
 
     def __init__(self, addresses: Collection[int] | None = None) -> None:
         self._addresses = None if addresses is None else frozenset(addresses)
         self._buf = bytearray()
         self.telegrams = 0
+        self.foreign_telegrams = 0
         self.crc_errors = 0
         self.framing_errors = 0
         self.discarded_bytes = 0
@@ -332,6 +335,9 @@ class TelegramReader:
                 out.append(self._unit(buf, start, end))
                 self.telegrams += 1
                 pos = end
+            elif status == "foreign":
+                self.foreign_telegrams += 1
+                pos = end
             elif status == "short" and not self._valid_inside(buf, start):
                 break  # wait for more bytes
             else:
@@ -352,23 +358,26 @@ class TelegramReader:
                 self.discarded_bytes += 1
 
     def _check(self, buf: bytearray, start: int) -> tuple[str, int]:
-        """Classify the candidate at ``start``: ok, short (incomplete), crc or framing."""
+        """Classify the candidate at ``start``: ok, foreign, short, crc or framing.
+
+        A complete, CRC-valid telegram to another address (e.g. the host's own echo on a
+        shared line) is "foreign" and skipped whole; an incomplete one is not waited for.
+        """
         have = len(buf) - start
-        if have >= 2 and self._addresses is not None and buf[start + 1] not in self._addresses:
-            return "framing", 0
+        foreign = have >= 2 and self._addresses is not None and buf[start + 1] not in self._addresses
         if have < 4:
-            return "short", 0
+            return ("framing" if foreign else "short"), 0
         length = buf[start + 2] | (buf[start + 3] << 8)
         minimum = 2 if buf[start + 1] & REPLY_ADDRESS_BIT else 1
         if not minimum <= length <= MAX_LEN:
             return "framing", 0
         end = start + length + 6
         if len(buf) < end:
-            return "short", 0
+            return ("framing" if foreign else "short"), 0
         crc = buf[end - 2] | (buf[end - 1] << 8)
         if crc16(buf[start : end - 2]) != crc:
-            return "crc", 0
-        return "ok", end
+            return ("framing" if foreign else "crc"), 0
+        return ("foreign" if foreign else "ok"), end
 
     def _valid_inside(self, buf: bytearray, start: int) -> bool:
         """Whether a complete valid telegram starts after ``start`` (the candidate is false)."""
@@ -474,11 +483,7 @@ def decode_measurements(
     angle_min, increment = _scan_geometry(n, partial, offset_cdeg, variant)
     units = Units(unit_code)
     values = raw & np.uint16(mode.mask)
-    dazzle = (
-        (raw >> mode.dazzle_bit) & 1 == 1
-        if mode.dazzle_bit is not None
-        else np.zeros(n, dtype=np.bool_)
-    )
+    dazzle = (raw >> mode.dazzle_bit) & 1 == 1 if mode.dazzle_bit is not None else np.zeros(n, dtype=np.bool_)
     return Scan(
         values=values,
         flag_bits=(raw >> mode.value_bits).astype(np.uint8),
@@ -496,9 +501,7 @@ def decode_measurements(
     )
 
 
-def _scan_geometry(
-    n: int, partial: bool, offset_cdeg: int, variant: Variant | None
-) -> tuple[float, float]:
+def _scan_geometry(n: int, partial: bool, offset_cdeg: int, variant: Variant | None) -> tuple[float, float]:
     """First bearing and increment (rad) of a scan of ``n`` values."""
     if variant is not None:
         expected = variant.fov_deg + 1 if partial else variant.values
@@ -809,9 +812,7 @@ class SickLmsDriver:
     ``clock()`` at reception minus the telegram's time on the wire (≈ the end of the scan).
     """
 
-    def __init__(
-        self, config: SickLmsConfig, *, clock: Callable[[], float] = time.monotonic
-    ) -> None:
+    def __init__(self, config: SickLmsConfig, *, clock: Callable[[], float] = time.monotonic) -> None:
         self._cfg = config
         self._clock = clock
         self._scans: deque[LaserScan] = deque(maxlen=config.queue_size)
@@ -826,9 +827,7 @@ class SickLmsDriver:
         self._link_baud = POWER_ON_BAUD
         self._counts = {"scans": 0, "dropped": 0, "decode": 0, "init": 0}
         self._link: _Link | None = _Link(open_port(config.port))
-        self._thread = threading.Thread(
-            target=self._run, name=f"sick-lms {config.port}", daemon=True
-        )
+        self._thread = threading.Thread(target=self._run, name=f"sick-lms {config.port}", daemon=True)
         self._thread.start()
 
     # ---- LaserDriver -----------------------------------------------------------------------
@@ -856,9 +855,7 @@ class SickLmsDriver:
         budget = self._cfg.reply_timeout_s * self._cfg.tries + 2.0
         self._thread.join(timeout=budget)
         if self._thread.is_alive():
-            log.warning(
-                "LMS reader thread on %s did not stop within %.1f s", self._cfg.port, budget
-            )
+            log.warning("LMS reader thread on %s did not stop within %.1f s", self._cfg.port, budget)
 
     def __enter__(self) -> SickLmsDriver:
         return self
@@ -909,9 +906,7 @@ class SickLmsDriver:
                 except _SensorRestarted as e:
                     self._set_fault(str(e), ProtocolError)
                 except (serial.SerialException, OSError) as e:
-                    self._set_fault(
-                        f"link to {self._cfg.port} lost ({e}); reconnecting", DeviceNotFound
-                    )
+                    self._set_fault(f"link to {self._cfg.port} lost ({e}); reconnecting", DeviceNotFound)
                     self._drop_link()
                     self._sleep(self._cfg.retry_delay_s)
                 except DriverError as e:
@@ -1028,9 +1023,7 @@ class SickLmsDriver:
         )
 
     def _mode(self, mode: int, extra: bytes = b"", what: str = "") -> None:
-        tel = self._transact(
-            Command.MODE, bytes((mode,)) + extra, Reply.MODE, self._cfg.mode_timeout_s
-        )
+        tel = self._transact(Command.MODE, bytes((mode,)) + extra, Reply.MODE, self._cfg.mode_timeout_s)
         result = tel.data[0] if tel.data else -1
         if result != 0:
             reason = {1: "not possible (wrong password?)", 2: "LMI fault"}.get(result, "unknown")
@@ -1052,25 +1045,19 @@ class SickLmsDriver:
         self._set_fault(f"initialising LMS on {cfg.port}", level=logging.INFO)
         found = self._find_baud()
         self._mode(Mode.REQUEST, what="request mode")
-        status = decode_status(
-            self._transact(Command.STATUS, b"", Reply.STATUS, cfg.reply_timeout_s)
-        )
+        status = decode_status(self._transact(Command.STATUS, b"", Reply.STATUS, cfg.reply_timeout_s))
         log.info("LMS on %s answers at %d baud: %s", cfg.port, found, status)
         if found != cfg.baud:
             self._switch_baud(cfg.baud)
         variant = cfg.variant
         tel = self._transact(Command.VARIANT, variant.encode(), Reply.VARIANT, cfg.mode_timeout_s)
         if tel.data[:1] != b"\x01" or tel.data[1:5] != variant.encode():
-            raise ProtocolError(
-                f"LMS rejected variant {variant.fov_deg}°/{variant.resolution_cdeg / 100}°"
-            )
+            raise ProtocolError(f"LMS rejected variant {variant.fov_deg}°/{variant.resolution_cdeg / 100}°")
         self._mode(Mode.INSTALLATION, cfg.password, "installation mode")
         block = self._transact(Command.READ_CONFIG, b"", Reply.CONFIG, cfg.config_timeout_s).data
         wanted = patch_config_block(block, cfg.measuring_mode, cfg.units)
         if wanted != block:
-            tel = self._transact(
-                Command.WRITE_CONFIG, wanted, Reply.CONFIG_WRITTEN, cfg.config_timeout_s
-            )
+            tel = self._transact(Command.WRITE_CONFIG, wanted, Reply.CONFIG_WRITTEN, cfg.config_timeout_s)
             if tel.data[:1] != b"\x01":
                 raise ProtocolError("LMS refused the configuration (units / measuring mode)")
         self._mode(Mode.CONTINUOUS, what="continuous output")
@@ -1142,8 +1129,7 @@ class SickLmsDriver:
             item = self._next(deadline)
             if item is None:
                 raise _NoAnswer(
-                    f"no scan from the LMS on {cfg.port} for {cfg.scan_timeout_s:.1f} s; "
-                    "re-initialising"
+                    f"no scan from the LMS on {cfg.port} for {cfg.scan_timeout_s:.1f} s; re-initialising"
                 )
             t_rx, size, tel = item
             if tel.command == Reply.VALUES and tel.address is not None:
