@@ -364,8 +364,10 @@ def simulate_scan(
     grid: OccupancyGrid,
     pose: Pose2,
     robots: Sequence[RenderedRobot] = (),
+    distractors: Sequence[Distractor] = (),
     *,
     mount: Pose2 | None = None,
+    laser_height_m: float = 0.25,
     n_beams: int = 181,
     fov_rad: float = math.pi,
     max_range_m: float = 8.0,
@@ -375,7 +377,9 @@ def simulate_scan(
 ) -> LaserScan:
     """A planar laser scan from ``pose`` (robot) seeing walls and robot bodies (for tests/bench).
 
-    Beyond ``max_range_m`` a beam reports ``max_range_m`` with flag NO_RETURN.
+    Distractors that reach down to the beam plane (``laser_height_m``) block it like a
+    cylinder of their width. Beyond ``max_range_m`` a beam reports ``max_range_m`` with flag
+    NO_RETURN.
     """
     m = mount or Pose2(0.0, 0.0, 0.0)
     sensor = pose.compose(m)
@@ -387,6 +391,10 @@ def simulate_scan(
     for rob in robots:
         t = _ray_circle(sensor.x_m, sensor.y_m, dx, dy, rob.pose.x_m, rob.pose.y_m, rob.radius_m)
         dist = np.minimum(dist, t)
+    for d in distractors:
+        if d.bottom_m <= laser_height_m <= d.bottom_m + d.height_m:
+            t = _ray_circle(sensor.x_m, sensor.y_m, dx, dy, d.x_m, d.y_m, d.width_m / 2.0)
+            dist = np.minimum(dist, t)
     if rng is not None:
         dist = dist + rng.normal(0.0, sigma_m, dist.shape)
     no_return = dist >= max_range_m

@@ -71,8 +71,9 @@ class MarkerConfig:
 
     HSV bounds use OpenCV's scale (H 0–179, S and V 0–255); the default accepts saturated
     yellow (about 40°–68° hue) and rejects orange. Sizes are metres, pixel sizes at 320 px.
-    ``size_tolerance`` is the σ of log(apparent/expected height); ``row_tolerance`` the σ of the
-    image-row error in marker heights. The laser hits the evader's body, whose centre (where
+    ``size_tolerance`` is the σ of log(apparent/expected height), ``aspect_tolerance`` that of
+    log(apparent/true width-to-height ratio), ``row_tolerance`` the σ of the image-row error in
+    marker heights. The laser hits the evader's body, whose centre (where
     the marker is) lies ``body_radius_m`` farther.
     """
 
@@ -91,6 +92,7 @@ class MarkerConfig:
     min_solidity: float = 0.7
     size_tolerance: float = 0.3
     row_tolerance: float = 0.6
+    aspect_tolerance: float = 0.5
     min_confidence: float = 0.05
     max_candidates: int = 8
     sigma_pixel: float = 1.0
@@ -205,6 +207,13 @@ def range_from_scan(
     return float(np.median(dist[inside]))
 
 
+def _covers(scan: LaserScan, bearing_rad: float) -> bool:
+    """Whether the scan has a beam pointing at ``bearing_rad`` (robot frame) from its mount."""
+    rel = wrap_angle(bearing_rad - scan.mount.theta_rad - scan.angle_min_rad)
+    span = scan.angle_increment_rad * (len(scan.ranges_m) - 1)
+    return 0.0 <= rel % (2.0 * math.pi) <= span
+
+
 def _gauss(x: float, sigma: float) -> float:
     return math.exp(-0.5 * (x / sigma) ** 2)
 
@@ -263,9 +272,10 @@ class MarkerDetector:
     ) -> DetectionSet:
         """All plausible markers in one frame taken at this pan/tilt (rad) and zoom ([0, 1]).
 
-        Confidence = shape score × size consistency × row consistency, at the laser range when
-        the scan gives one (the range is then reported), else at the range implied by the
-        apparent height (range reported as None).
+        Confidence = shape (fill, solidity, aspect) × size consistency × row consistency, at the
+        laser range when the scan gives one (the range is then reported), else at the range
+        implied by the apparent height (range reported as None); a laser that looks that way
+        and sees nothing within its range rules out near, large-looking candidates.
         """
         cfg, cam = self.config, self.camera
         f = cam.focal_px(zoom)
@@ -283,15 +293,19 @@ class MarkerDetector:
             )
             laser = surface + cfg.body_radius_m if surface is not None else None
             size_range = f * cfg.height_m / max(b.height_px, 1)
+            if laser is not None:
+                size_score = _gauss(math.log(size_range / laser), cfg.size_tolerance)
+            elif scan is not None and _covers(scan, bearing_cam) and size_range < scan.max_range_m:
+                # The laser looks that way and sees nothing: the target is beyond its range.
+                size_score = _gauss(math.log(size_range / scan.max_range_m), cfg.size_tolerance)
+            else:
+                size_score = 1.0
             dist = laser if laser is not None else size_range
-            size_score = (
-                _gauss(math.log(size_range / laser), cfg.size_tolerance)
-                if laser is not None
-                else 1.0
-            )
             expected_h = f * cfg.height_m / dist
             row_err = (b.v_px - self._expected_row(dist, tilt_rad, f)) / max(expected_h, 2.0)
-            conf = b.shape_score * size_score * _gauss(row_err, cfg.row_tolerance)
+            aspect_err = math.log((b.width_px / b.height_px) / (cfg.width_m / cfg.height_m))
+            shape = b.shape_score * _gauss(aspect_err, cfg.aspect_tolerance)
+            conf = shape * size_score * _gauss(row_err, cfg.row_tolerance)
             if conf < cfg.min_confidence:
                 continue
             sigma_b = math.hypot((cfg.sigma_pixel + 0.05 * b.width_px) / f, cfg.sigma_pan_rad)

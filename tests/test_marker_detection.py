@@ -1,0 +1,318 @@
+"""Marker detection on rendered images: bearing, range, occlusion, distractors, timing."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from agent.core.types import BeamFlag, DetectionSet, LaserScan, Pose2
+from agent.drivers.base import CameraDriver
+from agent.estimation.marker_detection import (
+    CameraModel,
+    MarkerConfig,
+    MarkerDetector,
+    detection_to_map,
+    range_from_scan,
+)
+from agent.maps.grid import OCCUPIED, OccupancyGrid
+from agent.maps.loader import load_map
+from sim_agent.camera_render import (
+    Distractor,
+    MarkerPanel,
+    RenderedRobot,
+    render_frame,
+    simulate_scan,
+)
+from sim_agent.sim_camera import SimCamera, SimCameraConfig, WorldView
+
+CAM = CameraModel()
+HFOV = CAM.hfov_rad(0.0)
+YELLOWISH = (40, 200, 230)
+ORANGE = (0, 140, 255)
+
+
+def room(width_m: float = 14.0, height_m: float = 10.0, inner_wall: bool = False) -> OccupancyGrid:
+    """A walled rectangle; optionally a 2 m wall across x = 5 m, y ∈ [4, 6]."""
+    res = 0.05
+    data = np.zeros((round(height_m / res), round(width_m / res)), dtype=np.int8)
+    data[[0, -1], :] = OCCUPIED
+    data[:, [0, -1]] = OCCUPIED
+    if inner_wall:
+        data[round(4.0 / res) : round(6.0 / res), round(5.0 / res) : round(5.0 / res) + 2] = OCCUPIED
+    return OccupancyGrid(data, res, 0.0, 0.0, name="room")
+
+
+def evader_at(x: float, y: float) -> RenderedRobot:
+    return RenderedRobot(Pose2(x, y, 0.3), marker=MarkerPanel())
+
+
+def detect_scene(
+    grid: OccupancyGrid,
+    robot: Pose2,
+    robots: list[RenderedRobot],
+    distractors: tuple[Distractor, ...] = (),
+    pan: float = 0.0,
+    seed: int = 0,
+    camera: CameraModel = CAM,
+    laser_mount: Pose2 | None = None,
+) -> DetectionSet:
+    rng = np.random.default_rng(seed)
+    m = camera.mount
+    cam_pose = robot.compose(Pose2(m.x_m, m.y_m, m.theta_rad + pan))
+    frame = render_frame(grid, cam_pose, HFOV, camera.width_px, camera.height_px, robots,
+                         distractors, rng, camera_height_m=camera.height_m)
+    scan = simulate_scan(grid, robot, robots, distractors, mount=laser_mount, n_beams=361, rng=rng)
+    return MarkerDetector(camera).detect(frame.image, pan, scan=scan)
+
+
+def truth_polar(robot: Pose2, target: Pose2) -> tuple[float, float]:
+    local = robot.inverse().compose(target)
+    return math.atan2(local.y_m, local.x_m), math.hypot(local.x_m, local.y_m)
+
+
+@pytest.mark.parametrize("dist", [1.0, 2.0, 3.0, 5.0, 6.5, 8.0])
+@pytest.mark.parametrize("side_deg", [-18.0, 0.0, 11.0])
+def test_bearing_and_range_from_1_to_8_m(dist: float, side_deg: float) -> None:
+    grid = room()
+    robot = Pose2(1.5, 5.0, 0.0)
+    a = math.radians(side_deg)
+    target = Pose2(robot.x_m + dist * math.cos(a), robot.y_m + dist * math.sin(a), 0.0)
+    dset = detect_scene(grid, robot, [evader_at(target.x_m, target.y_m)], seed=int(dist * 10))
+    assert dset.detections, "marker not detected"
+    best = dset.detections[0]
+    bearing, rng_m = truth_polar(robot, target)
+    assert abs(best.bearing_rad - bearing) <= math.radians(1.0)
+    assert best.range_m is not None and abs(best.range_m - rng_m) <= 0.1 + 0.02 * rng_m
+    assert best.confidence > 0.5
+
+
+def test_pan_and_mount_offsets_are_taken_into_account() -> None:
+    grid = room()
+    robot = Pose2(3.0, 3.0, 0.4)
+    camera = CameraModel(mount=Pose2(0.1, 0.05, 0.0))
+    target = robot.compose(Pose2(2.0, 3.0, 0.0))  # ~56 deg to the left: needs the pan
+    dset = detect_scene(grid, robot, [evader_at(target.x_m, target.y_m)], pan=0.9,
+                        camera=camera, laser_mount=Pose2(0.15, 0.0, 0.0))
+    bearing, rng_m = truth_polar(robot, target)
+    best = dset.detections[0]
+    assert dset.camera_pan_rad == pytest.approx(0.9)
+    assert abs(best.bearing_rad - bearing) <= math.radians(1.0)
+    assert best.range_m == pytest.approx(rng_m, abs=0.12)
+
+
+def test_occluded_marker_is_not_reported() -> None:
+    grid = room(inner_wall=True)
+    robot = Pose2(2.0, 5.0, 0.0)
+    evader = evader_at(8.0, 5.0)
+    frame = render_frame(grid, robot, HFOV, 320, 240, [evader], rng=np.random.default_rng(1))
+    assert frame.marker_pixels == (0,)
+    dset = detect_scene(grid, robot, [evader])
+    assert dset.detections == ()
+    visible = detect_scene(room(), robot, [evader])  # same scene without the wall
+    assert len(visible.detections) == 1
+
+
+def test_marker_behind_the_camera_or_outside_the_view_is_not_reported() -> None:
+    grid = room()
+    robot = Pose2(6.0, 5.0, 0.0)
+    for x, y in ((3.0, 5.0), (6.5, 8.0)):
+        assert detect_scene(grid, robot, [evader_at(x, y)]).detections == ()
+
+
+def test_another_robot_hides_the_marker() -> None:
+    grid = room()
+    robot = Pose2(1.5, 5.0, 0.0)
+    blocker = RenderedRobot(Pose2(2.5, 5.0, 0.0), height_m=0.6)  # a tall body right in front
+    dset = detect_scene(grid, robot, [evader_at(6.0, 5.0), blocker])
+    assert dset.detections == ()
+
+
+def distractor_scene() -> tuple[OccupancyGrid, Pose2, tuple[Distractor, ...]]:
+    grid = room()
+    robot = Pose2(1.5, 5.0, 0.0)
+    distractors = (
+        Distractor(7.0, 6.5, 0.3, 0.25, 1.0, YELLOWISH),  # poster well above the marker height
+        Distractor(5.0, 3.8, 0.7, 0.5, 0.0, YELLOWISH),  # a big yellow box on the floor
+        Distractor(4.0, 5.8, 0.25, 0.2, 0.3, ORANGE),  # marker-sized but orange
+        Distractor(13.9, 7.0, 0.6, 0.9, 0.2, YELLOWISH),  # poster on the far wall
+    )
+    return grid, robot, distractors
+
+
+def test_distractors_alone_are_rejected_or_low_confidence() -> None:
+    grid, robot, distractors = distractor_scene()
+    dset = detect_scene(grid, robot, [], distractors)
+    assert all(d.confidence < 0.3 for d in dset.detections), dset.detections
+
+
+def test_evader_wins_over_distractors() -> None:
+    grid, robot, distractors = distractor_scene()
+    target = Pose2(6.0, 4.6, 0.0)
+    dset = detect_scene(grid, robot, [evader_at(target.x_m, target.y_m)], distractors)
+    bearing, _ = truth_polar(robot, target)
+    best = dset.detections[0]
+    assert abs(best.bearing_rad - bearing) <= math.radians(1.0)
+    others = dset.detections[1:]
+    assert all(d.confidence < best.confidence - 0.3 for d in others)
+
+
+def test_without_laser_the_range_is_none() -> None:
+    grid, robot, _ = distractor_scene()
+    img = render_frame(grid, robot, HFOV, 320, 240, [evader_at(5.0, 5.3)],
+                       rng=np.random.default_rng(3)).image
+    dset = MarkerDetector().detect(img, 0.0)
+    best = dset.detections[0]
+    assert best.range_m is None and best.confidence > 0.5
+    assert best.bearing_rad == pytest.approx(math.atan2(0.3, 3.5), abs=math.radians(1.0))
+
+
+def test_colour_threshold_is_configurable() -> None:
+    grid = room()
+    robot = Pose2(1.5, 5.0, 0.0)
+    red = RenderedRobot(Pose2(4.0, 5.0, 0.0), marker=MarkerPanel(color_bgr=(30, 30, 220)))
+    img = render_frame(grid, robot, HFOV, 320, 240, [red]).image
+    assert MarkerDetector().detect(img, 0.0).detections == ()
+    red_cfg = MarkerConfig(hsv_low=(0, 120, 80), hsv_high=(8, 255, 255))
+    assert len(MarkerDetector(config=red_cfg).detect(img, 0.0).detections) == 1
+
+
+def test_detect_is_fast_enough() -> None:
+    grid, robot, distractors = distractor_scene()
+    img = render_frame(grid, robot, HFOV, 320, 240, [evader_at(6.0, 4.6)], distractors,
+                       np.random.default_rng(0)).image
+    scan = simulate_scan(grid, robot, [evader_at(6.0, 4.6)])
+    det = MarkerDetector()
+    times = []
+    for _ in range(30):
+        t0 = time.perf_counter()
+        det.detect(img, 0.0, scan=scan)
+        times.append(time.perf_counter() - t0)
+    assert float(np.median(times)) <= 0.005
+
+
+def test_corridor_map_renders_and_detects() -> None:
+    grid = load_map("corridor")
+    robot = Pose2(1.5, 7.0, 0.0)
+    evader = evader_at(6.0, 7.2)
+    dset = detect_scene(grid, robot, [evader])
+    bearing, rng_m = truth_polar(robot, evader.pose)
+    assert abs(dset.detections[0].bearing_rad - bearing) <= math.radians(1.0)
+    assert dset.detections[0].range_m == pytest.approx(rng_m, abs=0.15)
+
+
+# --- range from the laser ------------------------------------------------------------------
+
+
+def make_scan(ranges: list[float], mount: Pose2 | None = None, flags: list[int] | None = None,
+              max_range: float = 8.0) -> LaserScan:
+    n = len(ranges)
+    return LaserScan(0.0, -math.pi / 2, math.pi / (n - 1), np.array(ranges), max_range,
+                     None if flags is None else np.array(flags, dtype=np.uint8),
+                     mount or Pose2(0.0, 0.0, 0.0))
+
+
+def test_range_from_scan_median_and_invalid_beams() -> None:
+    ranges = [5.0] * 181
+    ranges[88:93] = [2.01, 2.02, 0.1, 0.5, 1.99]  # straight ahead ~2 m, a spike, a dazzled beam
+    flags = [BeamFlag.OK] * 181
+    flags[90] = BeamFlag.DAZZLE
+    scan = make_scan(ranges, flags=flags)
+    assert range_from_scan(scan, 0.0, half_width_rad=math.radians(2.5)) == pytest.approx(2.0)
+    assert range_from_scan(make_scan([8.0] * 181), 0.0) is None  # all at max range
+
+
+def test_range_from_scan_handles_sensor_parallax() -> None:
+    # Laser 0.3 m ahead of the camera; target 2 m from the camera at 30 deg left.
+    cam = Pose2(0.0, 0.0, 0.0)
+    laser = Pose2(0.3, 0.0, 0.0)
+    tx, ty = 2.0 * math.cos(math.radians(30)), 2.0 * math.sin(math.radians(30))
+    n = 721
+    angles = -math.pi / 2 + np.arange(n) * math.pi / (n - 1)
+    want = math.atan2(ty, tx - 0.3)
+    ranges = np.where(np.abs(angles - want) < math.radians(1.5), math.hypot(tx - 0.3, ty), 6.0)
+    scan = LaserScan(0.0, -math.pi / 2, math.pi / (n - 1), ranges, 8.0, mount=laser)
+    got = range_from_scan(scan, math.radians(30), cam, half_width_rad=math.radians(0.5))
+    assert got == pytest.approx(2.0, abs=0.01)
+
+
+# --- map position and covariance -------------------------------------------------------------
+
+
+def test_detection_to_map_position_and_covariance() -> None:
+    pose = Pose2(1.0, 2.0, math.pi / 2)
+    xy, cov = detection_to_map(pose, 0.0, 3.0, 0.01, 0.05)
+    assert xy == pytest.approx([1.0, 5.0])
+    # Range error along world y, bearing error (3 m × 0.01 rad) along world x.
+    assert cov == pytest.approx(np.diag([(3.0 * 0.01) ** 2, 0.05**2]), abs=1e-12)
+    _, cov_pose = detection_to_map(pose, 0.0, 3.0, 0.01, 0.05, np.diag([0.01, 0.02, 0.001]))
+    assert cov_pose[0, 0] == pytest.approx(0.03**2 + 0.01 + 9.0 * 0.001)
+    assert cov_pose[1, 1] == pytest.approx(0.05**2 + 0.02)
+
+
+def test_detection_to_map_covariance_matches_monte_carlo() -> None:
+    rng = np.random.default_rng(5)
+    pose = Pose2(-1.0, 0.5, 0.7)
+    b, r, sb, sr = 0.4, 4.0, 0.02, 0.1
+    _, cov = detection_to_map(pose, b, r, sb, sr)
+    bs = b + sb * rng.standard_normal(200_000)
+    rs = r + sr * rng.standard_normal(200_000)
+    pts = np.stack([rs * np.cos(bs + pose.theta_rad), rs * np.sin(bs + pose.theta_rad)])
+    assert np.cov(pts) == pytest.approx(cov, rel=0.05, abs=1e-4)
+
+
+def test_camera_model_field_of_view() -> None:
+    cam = CameraModel(hfov_wide_rad=math.radians(60.0), zoom_ratio=10.0)
+    assert cam.hfov_rad(0.0) == pytest.approx(math.radians(60.0))
+    assert math.tan(cam.hfov_rad(1.0) / 2) == pytest.approx(math.tan(math.radians(30.0)) / 10)
+    assert cam.column_bearing(cam.cx_px, 0.25) == pytest.approx(0.25)
+    assert cam.column_bearing(0.0, 0.0) > 0.0  # left edge of the image is CCW
+
+
+# --- the simulated camera driver --------------------------------------------------------------
+
+
+def test_sim_camera_detects_and_tracks() -> None:
+    grid = room()
+    state = {"t": 0.0}
+    robot = Pose2(1.5, 5.0, 0.0)
+    evader = evader_at(4.0, 6.8)  # ~36 deg left: outside the 48.8 deg view at pan 0
+
+    def world() -> WorldView:
+        state["t"] += 0.25
+        return WorldView(state["t"], grid, robot, [evader], (),
+                         simulate_scan(grid, robot, [evader], n_beams=361))
+
+    cam = SimCamera(world, SimCameraConfig(), seed=1)
+    assert isinstance(cam, CameraDriver)
+    cam.point(0.0, 0.0, 0.0)
+    first = cam.poll()
+    assert len(first) == 1 and first[0].detections == ()
+    cam.point(0.6, 0.0, 0.0)
+    seen = []
+    for _ in range(6):
+        for dset in cam.poll():
+            seen += dset.detections
+    bearing, rng_m = truth_polar(robot, evader.pose)
+    assert seen and abs(seen[-1].bearing_rad - bearing) <= math.radians(1.0)
+    assert seen[-1].range_m == pytest.approx(rng_m, abs=0.15)
+    cam.track()
+    for _ in range(12):
+        cam.poll()
+    assert cam.pose.pan_rad == pytest.approx(bearing, abs=math.radians(3.0))
+    cam.close()
+    assert cam.poll() == []
+
+
+def test_sim_camera_respects_the_frame_period_and_reports_faults() -> None:
+    grid = room()
+    times = iter([0.0, 0.05, 0.1, 0.25])
+
+    def world() -> WorldView:
+        return WorldView(next(times), grid, Pose2(2.0, 5.0, 0.0))
+
+    cam = SimCamera(world)
+    assert [len(cam.poll()) for _ in range(4)] == [1, 0, 0, 1]
+    assert cam.poll() == [] and cam.fault is not None  # the iterator is exhausted
