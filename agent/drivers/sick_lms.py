@@ -894,42 +894,42 @@ class SickLmsDriver:
     # ---- reader thread ---------------------------------------------------------------------
 
     def _run(self) -> None:
+        cfg = self._cfg
         try:
             while not self._stop.is_set():
                 try:
                     if self._link is None:
-                        self._link = _Link(open_port(self._cfg.port))
-                        self._link_baud = POWER_ON_BAUD
-                        log.info("reopened %s", self._cfg.port)
+                        self._reopen()
                     self._initialise()
                     self._stream()
                 except _SensorRestarted as e:
                     self._set_fault(str(e), ProtocolError)
                 except (serial.SerialException, OSError) as e:
-                    self._set_fault(f"link to {self._cfg.port} lost ({e}); reconnecting", DeviceNotFound)
+                    self._set_fault(f"link to {cfg.port} lost ({e}); reconnecting", DeviceNotFound)
                     self._drop_link()
-                    self._sleep(self._cfg.retry_delay_s)
+                    self._sleep(cfg.retry_delay_s)
                 except DriverError as e:
-                    self._set_fault(str(e), type(e))
-                    self._sleep(self._cfg.retry_delay_s)
+                    kind = DriverError if isinstance(e, _NoAnswer) else type(e)
+                    self._set_fault(f"{e}; retrying in {cfg.retry_delay_s:.1f} s", kind)
+                    self._sleep(cfg.retry_delay_s)
         except _Stopped:
             pass
         except Exception:
-            log.exception("LMS reader thread on %s failed", self._cfg.port)
+            log.exception("LMS reader thread on %s failed", cfg.port)
             self._set_fault("driver thread crashed (see log)", DriverError)
         finally:
             self._shutdown()
 
-    def _set_fault(
-        self,
-        message: str | None,
-        kind: type[DriverError] = DriverError,
-        level: int = logging.WARNING,
-    ) -> None:
+    def _reopen(self) -> None:
+        self._link = _Link(open_port(self._cfg.port))
+        self._link_baud = POWER_ON_BAUD
+        log.info("reopened %s", self._cfg.port)
+
+    def _set_fault(self, message: str | None, kind: type[DriverError] = DriverError) -> None:
         if message is not None:
             self._streaming.clear()
             if message != self._fault:
-                log.log(level, "LMS %s: %s", self._cfg.port, message)
+                log.warning("LMS %s: %s", self._cfg.port, message)
         self._fault = message
         self._fault_type = kind
 
@@ -1042,7 +1042,7 @@ class SickLmsDriver:
     def _initialise(self) -> None:
         self._counts["init"] += 1
         cfg = self._cfg
-        self._set_fault(f"initialising LMS on {cfg.port}", level=logging.INFO)
+        self._streaming.clear()  # the last fault (or "initialising") stays until streaming
         found = self._find_baud()
         self._mode(Mode.REQUEST, what="request mode")
         status = decode_status(self._transact(Command.STATUS, b"", Reply.STATUS, cfg.reply_timeout_s))
