@@ -28,7 +28,7 @@ import socket
 import threading
 import time
 import tty
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType, TracebackType
@@ -41,6 +41,7 @@ from agent.drivers.p2os import (
     MAX_PAYLOAD,
     P2DX,
     Cmd,
+    Command,
     PacketReader,
     RobotParams,
     SimStat,
@@ -81,6 +82,8 @@ class EmulatorStats:
     laser_mode: int
     target_v_mps: float
     target_w_radps: float
+    recent: tuple[tuple[float, Command], ...]
+    """The last commands received, as (receive time, command), oldest first."""
 
 
 @dataclass(slots=True)
@@ -184,6 +187,8 @@ class P2osEmulator:
         self._sessions = 0
         self._watchdog_trips = 0
         self._commands: Counter[int] = Counter()
+        self._recent: deque[tuple[float, Command]] = deque(maxlen=64)
+        self._muted = False
 
     # -- lifecycle ----------------------------------------------------------------------------
 
@@ -254,6 +259,11 @@ class P2osEmulator:
         self._master = self._slave = None
         self._pty_path = None
 
+    def mute(self, muted: bool = True) -> None:
+        """Stop (or resume) sending while still obeying commands: a robot whose transmit line
+        broke. Lets tests exercise the driver's link-loss path while the robot still listens."""
+        self._muted = muted
+
     def drop_client(self) -> None:
         """Cut the TCP link abruptly (no CLOSE), as a crashed network would."""
         self._drop_reason = "dropped on purpose"
@@ -285,6 +295,7 @@ class P2osEmulator:
                 laser_mode=s.laser_mode,
                 target_v_mps=s.v_mps,
                 target_w_radps=s.w_radps,
+                recent=tuple(self._recent),
             )
 
     # -- serving thread -----------------------------------------------------------------------
@@ -355,9 +366,14 @@ class P2osEmulator:
         with self._lock:
             now = self._clock()
             for payload in self._reader.feed(data):
-                self._handle(payload, now)
+                try:
+                    self._handle(payload, now)
+                except Exception:  # a bad command must not take the robot down
+                    log.exception("P2OS emulator failed on packet %s", payload.hex())
 
     def _send(self, data: bytes) -> None:
+        if self._muted:
+            return
         if self._transport == "tcp":
             if self._client is None:
                 return
@@ -409,6 +425,7 @@ class P2osEmulator:
             s.watchdog_tripped = False
             log.info("P2OS emulator: client is back, watchdog cleared")
         self._commands[cmd.number] += 1
+        self._recent.append((now, cmd))
         n = cmd.number
         if s.phase < 3:
             if n in (Cmd.SYNC0, Cmd.SYNC1, Cmd.SYNC2):

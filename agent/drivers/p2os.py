@@ -1134,7 +1134,8 @@ class P2osConfig:
     """Sonar costs ~48 SIP bytes per cycle, too much for 9600 baud together with the rest."""
     sim_truth: bool = False
     """Ask a simulator (MobileSim, the emulator) for SIMSTAT every cycle and fill
-    ``Odometry.truth``. Real robots ignore the request."""
+    ``Odometry.truth``; each reading is held until its cycle's SIMSTAT (or the next SIP)
+    arrives. Real robots ignore the request."""
     trans_accel_mmps2: int | None = None
     trans_decel_mmps2: int | None = None
     rot_accel_degps2: int | None = None
@@ -1296,15 +1297,7 @@ class P2osConnection:
             thread.join(timeout=2.0 + self.config.poll_s)
         port = self._port
         if port is not None:
-            if self._session:
-                try:
-                    self._write(port, _ZERO_VELOCITY + command(Cmd.ENABLE, 0) + command(Cmd.CLOSE))
-                    port.flush()
-                except (serial.SerialException, OSError) as e:
-                    log.warning(
-                        "could not send the shutdown sequence to %s: %s", self.config.url, e
-                    )
-            self._close_port(port)
+            self._shutdown(port)
         self._session = False
         self._port = None
         self._fault = "closed"
@@ -1314,6 +1307,17 @@ class P2osConnection:
     def __enter__(self) -> P2osConnection:
         self.connect()
         return self
+
+    def _shutdown(self, port: serial.SerialBase) -> None:
+        """Leave the robot safe: zero velocity, motors off, CLOSE; then release the port."""
+        if self._session:
+            try:
+                self._write(port, _ZERO_VELOCITY + command(Cmd.ENABLE, 0) + command(Cmd.CLOSE))
+                port.flush()
+            except (serial.SerialException, OSError) as e:
+                log.warning("could not send the shutdown sequence to %s: %s", self.config.url, e)
+        self._session = False
+        self._close_port(port)
 
     def __exit__(self, *exc: object) -> None:
         self.close()
@@ -1588,6 +1592,8 @@ class P2osConnection:
                 port = self._open_port()
                 self._establish(port)
             except _Stopped:
+                if port is not None:
+                    self._close_port(port)
                 break
             except (DriverError, serial.SerialException, OSError) as e:
                 if port is not None:
@@ -1596,6 +1602,9 @@ class P2osConnection:
                 (log.warning if attempt == 1 else log.debug)("%s", self._fault)
                 delay = min(2.0 * delay, cfg.reconnect_max_s)
                 continue
+            if self._stop.is_set():  # close() gave up waiting for us: do its job
+                self._shutdown(port)
+                break
             self.reconnects += 1
             return port
         self._port = None
