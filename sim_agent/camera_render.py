@@ -257,6 +257,7 @@ def render_frame(
                 obj.bottom_m + obj.height_m, obj.color_bgr, depth, label=-2,
             )
 
+    img = np.asarray(cv2.GaussianBlur(img, (3, 3), 0.6), dtype=np.uint8)  # optics
     if rng is not None:
         img = _add_noise(img, rng, noise_sigma)
     counts = np.bincount(p.labels[p.labels >= 0].ravel(), minlength=len(robots))

@@ -316,3 +316,25 @@ def test_sim_camera_respects_the_frame_period_and_reports_faults() -> None:
     cam = SimCamera(world)
     assert [len(cam.poll()) for _ in range(4)] == [1, 0, 0, 1]
     assert cam.poll() == [] and cam.fault is not None  # the iterator is exhausted
+
+
+@pytest.mark.parametrize(("tilt", "zoom"), [(0.0, 0.5), (0.15, 0.0), (-0.03, 0.3)])
+def test_sim_camera_with_zoom_and_tilt(tilt: float, zoom: float) -> None:
+    grid = room()
+    robot = Pose2(1.5, 5.0, 0.0)
+    evader = evader_at(8.5, 5.2)  # 1.6 deg left: inside the 8 deg view at zoom 0.5
+    scan = simulate_scan(grid, robot, [evader], n_beams=361)
+    stamps = iter(np.arange(0.0, 100.0, 1.0))
+
+    def world() -> WorldView:
+        return WorldView(float(next(stamps)), grid, robot, [evader], (), scan)
+
+    cam = SimCamera(world, SimCameraConfig(tilt_limits_rad=(-0.5, 0.5)), seed=2)
+    cam.point(0.0, tilt, zoom)
+    for _ in range(3):
+        (dset,) = cam.poll()
+    assert dset.fov_rad == pytest.approx(CAM.hfov_rad(zoom))
+    bearing, rng_m = truth_polar(robot, evader.pose)
+    best = dset.detections[0]
+    assert abs(best.bearing_rad - bearing) <= math.radians(0.5)
+    assert best.range_m == pytest.approx(rng_m, abs=0.15) and best.confidence > 0.5
