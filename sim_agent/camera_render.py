@@ -32,7 +32,11 @@ _PAD = 2
 
 @dataclass(frozen=True, slots=True)
 class MarkerPanel:
-    """The evader's colour marker: a panel above the robot body (metres, BGR colour)."""
+    """The evader's colour marker: a panel above the robot body (metres, BGR colour).
+
+    Drawn facing the camera at the robot centre, as a marker wrapped around a mast looks from
+    any side (a flat panel would vanish edge-on).
+    """
 
     width_m: float = 0.25
     height_m: float = 0.20

@@ -313,6 +313,18 @@ def test_reported_pose_enables_inquiries() -> None:
     assert ctl.last_error is not None and "0x41" in ctl.last_error
 
 
+def test_busy_answer_resends_the_last_command() -> None:
+    line = FakeLine()
+    ctl = ptz.PtzController(line, ptz.Vcc4Ptz(), command_interval_s=0.3)
+    ctl.service(0.0)
+    line.rx = bytes.fromhex("fe30303130ef")  # busy
+    ctl.service(0.3)
+    line.rx = bytes.fromhex("fe30303030ef")  # ok
+    ctl.service(0.6)
+    assert line.written == [ptz.vcc4_power(True), ptz.vcc4_power(True), ptz.vcc4_host_control()]
+    assert ctl.last_error is None
+
+
 def test_targets_are_clamped_to_the_unit() -> None:
     ctl = ptz.PtzController(FakeLine(), ptz.ViscaPtz())
     ctl.set_target(ptz.PtzPose(math.radians(170.0), math.radians(40.0), 3.0))

@@ -844,10 +844,11 @@ class PtzUnit(Protocol):
     def shutdown(self) -> list[Outgoing]: ...
 
     def feed(self, data: bytes) -> list[tuple[str, float]]:
-        """Decode reply bytes into ``("pan"|"tilt"|"zoom"|"error"|"ack", value)`` events.
+        """Decode reply bytes into ``("pan"|"tilt"|"zoom"|"error"|"busy"|"ack", value)`` events.
 
-        Angles in rad (agent convention), zoom in [0, 1], errors as the camera's code; "ack" is
-        any other valid answer (it proves the line is bidirectional).
+        Angles in rad (agent convention), zoom in [0, 1], errors as the camera's code; "busy"
+        means the last message must be sent again; "ack" is any other valid answer (it proves
+        the line is bidirectional).
         """
         ...
 
@@ -878,7 +879,10 @@ class ViscaPtz:
     @property
     def tilt_limits_rad(self) -> tuple[float, float]:
         lo, hi = self.model.tilt_limits_deg
-        return math.radians(lo), math.radians(hi)
+        return (math.radians(-hi), math.radians(-lo)) if self.inverted else (
+            math.radians(lo),
+            math.radians(hi),
+        )
 
     @property
     def max_rates_radps(self) -> tuple[float, float]:
@@ -933,7 +937,9 @@ class ViscaPtz:
                 log.debug("ignoring malformed VISCA packet %s", packet.hex())
                 continue
             if reply.kind is ViscaReplyKind.ERROR:
-                if reply.error != ViscaError.CANCELLED:
+                if reply.error == ViscaError.BUFFER_FULL:
+                    events.append(("busy", 0.0))
+                elif reply.error != ViscaError.CANCELLED:
                     events.append(("error", float(reply.error or 0)))
                 continue
             pt = decode_pan_tilt_position(reply)
@@ -1035,6 +1041,9 @@ class Vcc4Ptz:
             if reply is None:
                 log.debug("ignoring malformed VC-C4 answer %s", packet.hex())
                 continue
+            if reply.busy:
+                events.append(("busy", 0.0))
+                continue
             if not reply.ok:
                 events.append(("error", float(reply.e0)))
                 continue
@@ -1060,6 +1069,9 @@ class Vcc4Ptz:
 class PtzController:
     """Sends a PTZ unit's messages over a line at the camera's pace and tracks its pose.
 
+    A "busy" answer (VC-C4 ``31``, VISCA buffer full) re-sends the last message, at most
+    ``max_retries`` times.
+
     Not thread-safe by itself: one thread calls :meth:`service`; :meth:`set_target` may be
     called from another (it only swaps an immutable value).
     """
@@ -1071,6 +1083,7 @@ class PtzController:
         command_interval_s: float = 0.3,
         inquiry_interval_s: float = 1.0,
         min_step_rad: float = math.radians(0.5),
+        max_retries: int = 5,
     ) -> None:
         self.line = line
         self.unit = unit
@@ -1086,6 +1099,9 @@ class PtzController:
         self._last_service_s: float | None = None
         self.bidirectional = False
         self.last_error: str | None = None
+        self.max_retries = max_retries
+        self._last_msg: Outgoing | None = None
+        self._retries = 0
 
     def set_target(self, pose: PtzPose) -> None:
         """Where the camera should point; clamped to the unit's limits."""
@@ -1149,6 +1165,9 @@ class PtzController:
                 self._queue.extend(self.unit.inquire())
         if self._queue:
             msg = self._queue.popleft()
+            if msg is not self._last_msg:
+                self._retries = 0
+            self._last_msg = msg
             self.line.write(msg.data)
             self.line.request(msg.reply_bytes)
             self._last_send_s = now_s
@@ -1167,6 +1186,9 @@ class PtzController:
             elif name == "error":
                 self.last_error = f"camera reported error code 0x{int(value):02x}"
                 log.warning("%s", self.last_error)
+            elif name == "busy" and self._last_msg is not None and self._retries < self.max_retries:
+                self._retries += 1
+                self._queue.appendleft(self._last_msg)
         self._estimate = PtzPose(pan, tilt, zoom)
 
     def shutdown(self) -> None:
