@@ -85,8 +85,9 @@ def cast_rays(
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Distance along each ray to the first occupied cell, and whether it hit an x-facing side.
 
-    Rays are sampled every half cell and the hit is refined to the entry point of the hit cell
-    (slab test). Space outside the grid counts as wall; misses return ``max_range_m``.
+    Rays are sampled every half cell; the hit is refined by an exact cell traversal between the
+    last free sample and the first occupied one. Space outside the grid counts as wall; misses
+    return ``max_range_m``.
     """
     res = grid.resolution_m
     n = angles_rad.shape[0]
@@ -106,7 +107,7 @@ def cast_rays(
     dy = np.sin(angles_rad)
     step = 0.5
     n_samples = int(max_range_m / (step * res)) + 1
-    hit_idx = np.full(n, -1, dtype=np.int64)
+    hit_t = np.full(n, -1.0)
     active = np.arange(n)
     start, chunk = 0, _CHUNK_SAMPLES
     gx32, gy32 = np.float32(gx + _PAD), np.float32(gy + _PAD)
@@ -118,23 +119,29 @@ def cast_rays(
         hit = np.take(flat, idx, mode="clip")
         first = hit.argmax(axis=0)
         got = hit[first, np.arange(active.size)]
-        hit_idx[active[got]] = idx[first[got], np.nonzero(got)[0]]
+        hit_t[active[got]] = t[first[got]]
         active = active[~got]
         start += chunk
         chunk *= 2
-    ok = hit_idx >= 0
+    ok = hit_t >= 0.0
     if ok.any():
-        r = hit_idx[ok] // w2 - _PAD
-        c = hit_idx[ok] % w2 - _PAD
-        x_lo = grid.origin_x_m + c * res
-        y_lo = grid.origin_y_m + r * res
+        # Exact traversal between the last free sample and the hit sample: half a cell apart,
+        # so the ray crosses at most one x and one y cell boundary there.
+        ddx, ddy = dx[ok], dy[ok]
+        t0 = hit_t[ok] - step
+        px, py = gx + _PAD + t0 * ddx, gy + _PAD + t0 * ddy
+        cx, cy = np.floor(px), np.floor(py)
         with np.errstate(divide="ignore", invalid="ignore"):
-            tx1, tx2 = (x_lo - x_m) / dx[ok], (x_lo + res - x_m) / dx[ok]
-            ty1, ty2 = (y_lo - y_m) / dy[ok], (y_lo + res - y_m) / dy[ok]
-        tx = np.where(np.isfinite(tx1), np.minimum(tx1, tx2), -np.inf)
-        ty = np.where(np.isfinite(ty1), np.minimum(ty1, ty2), -np.inf)
-        dist[ok] = np.clip(np.maximum(tx, ty), 0.0, max_range_m)
-        x_face[ok] = tx > ty
+            tx = np.where(ddx > 0, (cx + 1 - px) / ddx, np.where(ddx < 0, (cx - px) / ddx, np.inf))
+            ty = np.where(ddy > 0, (cy + 1 - py) / ddy, np.where(ddy < 0, (cy - py) / ddy, np.inf))
+        x_first = tx < ty
+        c1 = (cx + np.where(x_first, np.sign(ddx), 0)).astype(np.int64)
+        r1 = (cy + np.where(x_first, 0, np.sign(ddy))).astype(np.int64)
+        first_hit = np.take(flat, r1 * w2 + c1, mode="clip")
+        t_cells = t0 + np.where(first_hit, np.minimum(tx, ty), np.maximum(tx, ty))
+        face_x = np.where(first_hit, x_first, ~x_first)
+        dist[ok] = np.clip(t_cells * res, 0.0, max_range_m)
+        x_face[ok] = face_x
     return dist, x_face
 
 
@@ -230,7 +237,8 @@ def render_frame(
     lower = (p.row_centres >= height / 2.0)[:, None]
     background = _to_u8(np.where(lower, floor_col, ceil_col))[:, None, :]
     hit_x, hit_y = camera.x_m + dist * np.cos(angles), camera.y_m + dist * np.sin(angles)
-    cell_tone = (np.floor(hit_x / 0.5) + np.floor(hit_y / 0.5)) % 2
+    along = np.where(x_face, hit_y, hit_x)  # position along the wall: 0.5 m panels
+    cell_tone = np.floor(along / 0.5) % 2
     wall_factor = _distance_shade(dist) * np.where(x_face, 1.0, 0.82) * (0.94 + 0.06 * cell_tone)
     wall_col = _to_u8(_shade((168, 170, 176), wall_factor))[None, :, :]
     wall = ((rc >= top[None, :]) & (rc < bot[None, :])).astype(np.uint8)
