@@ -433,3 +433,17 @@ def test_driver_detects_in_rendered_frames_and_tracks() -> None:
         driver.close()
     assert frames.closed and line.closed
     assert line.written[-1] == ptz.visca_power(False)
+
+
+def test_open_needs_a_control_line_and_a_camera() -> None:
+    from agent.drivers.base import DriverError
+
+    with pytest.raises(DriverError, match="serial_url"):
+        ptz.PtzCameraDriver.open(ptz.PtzCameraConfig(video="/dev/video-none-here"))
+    sent: list[bytes] = []
+    with pytest.raises(DeviceNotFound):
+        ptz.PtzCameraDriver.open(
+            ptz.PtzCameraConfig(model=ptz.PtzModelName.VCC4, video="/dev/video-none-here"),
+            aux=ptz.AuxControlLine(sent.append),
+        )
+    assert sent == []  # nothing was sent to a camera that could not be opened
