@@ -1134,7 +1134,7 @@ class SickLmsDriver:
             t_rx, size, tel = item
             if tel.command == Reply.VALUES and tel.address is not None:
                 try:
-                    scan = decode_measurements(tel, cfg.measuring_mode)
+                    scan = decode_measurements(tel, cfg.measuring_mode, cfg.variant)
                 except ProtocolError as e:
                     self._counts["decode"] += 1
                     log.warning("dropping bad scan: %s", e)
