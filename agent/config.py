@@ -21,14 +21,18 @@ class ConfigError(ValueError):
 
 
 @dataclass(frozen=True, slots=True)
-class RobotLimits:
-    """Motion limits of a Pioneer 2DX (ARIA p2dx.p defaults, MobileSim's model)."""
+class RobotConfig:
+    """This robot: motion limits of a Pioneer 2DX (ARIA p2dx.p defaults, MobileSim's model)
+    and its known start pose in the team frame (m, degrees; simulation supplies its own)."""
 
     max_v_mps: float = 0.75
     max_w_radps: float = math.radians(100.0)
     accel_mps2: float = 0.3
     decel_mps2: float = 0.6
     radius_m: float = 0.26
+    start_x_m: float = 0.0
+    start_y_m: float = 0.0
+    start_theta_deg: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,12 +84,12 @@ class Config:
     """Everything one process needs; ``zenoh`` maps Zenoh config paths to JSON values."""
 
     game: GameConfig = field(default_factory=GameConfig)
-    robot: RobotLimits = field(default_factory=RobotLimits)
+    robot: RobotConfig = field(default_factory=RobotConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     zenoh: dict[str, Any] = field(default_factory=dict)
 
 
-_SECTIONS: dict[str, type] = {"game": GameConfig, "robot": RobotLimits, "sim": SimConfig}
+_SECTIONS: dict[str, type] = {"game": GameConfig, "robot": RobotConfig, "sim": SimConfig}
 
 
 def _build(cls: type, table: dict[str, Any], where: str) -> Any:

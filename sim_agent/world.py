@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import binary_dilation
 
-from agent.config import RobotLimits, SimConfig
+from agent.config import RobotConfig, SimConfig
 from agent.core.types import (
     Detection,
     DetectionSet,
@@ -39,6 +39,9 @@ from agent.maps.grid import OccupancyGrid
 from agent.maps.regions import clearance_m
 
 DT_S = 0.1
+_MAX_GRAZES = 12  # coarse restarts per scan; a beam still grazing after these reads max range
+_CHUNK = 40  # coarse samples marched per beam and round (beams stop marching once they hit)
+_MAX_SAMPLES = 1000
 
 
 @dataclass(slots=True)
@@ -70,7 +73,7 @@ class World:
         grid: OccupancyGrid,
         robots: list[tuple[RobotId, Pose2]],
         sim: SimConfig,
-        limits: RobotLimits,
+        limits: RobotConfig,
         rng: np.random.Generator,
     ) -> None:
         self.grid = grid
@@ -81,7 +84,11 @@ class World:
         self.steps = 0
         self._clear = clearance_m(grid, unknown_is_obstacle=False)
         self._occ = grid.occupied()
-        self._occ_dilated = binary_dilation(self._occ, structure=np.ones((5, 5), dtype=bool))
+        self._pad = int(math.ceil(max(sim.laser_max_range_m, sim.camera_range_m) / grid.resolution_m)) + 4
+        dilated = binary_dilation(self._occ, structure=np.ones((5, 5), dtype=bool))
+        self._occ_flat = np.pad(self._occ, self._pad, constant_values=True).ravel()
+        self._dil_flat = np.pad(dilated, self._pad, constant_values=True).ravel()
+        self._padded_w = self._occ.shape[1] + 2 * self._pad
         self.robots: dict[RobotId, SimRobot] = {
             rid: SimRobot(rid, pose, limits.radius_m) for rid, pose in robots
         }
@@ -90,6 +97,7 @@ class World:
                 raise ValueError(f"{r.rid} starts inside an obstacle at {r.pose}")
         self.min_pursuer_separation_m = self._pursuer_separation()
         self.robot_robot_collisions = 0
+        self.scan_cache: dict[RobotId, LaserScan] = {}
         self._touching_pairs: set[tuple[RobotId, RobotId]] = set()
 
     # ------------------------------------------------------------ commands and physics
@@ -219,7 +227,9 @@ class World:
         noisy = np.where(hit, np.clip(noisy, 0.0, s.laser_max_range_m), s.laser_max_range_m)
         flags = np.where(hit, 0, 1).astype(np.uint8)
         flags.flags.writeable = False
-        return LaserScan(self.time_s, a0, inc, readonly(noisy), s.laser_max_range_m, flags)
+        scan = LaserScan(self.time_s, a0, inc, readonly(noisy), s.laser_max_range_m, flags)
+        self.scan_cache[rid] = scan
+        return scan
 
     def cast(
         self,
@@ -232,35 +242,39 @@ class World:
         """Ranges along ``angles`` from (x, y); ``max_range_m`` where nothing is hit.
 
         Walls: a coarse march at two cells per sample on the occupancy dilated by two cells
-        (so no wall can be stepped over), then a fine march at 1/8 cell over the last coarse
-        step on the true occupancy: ~6x fewer lookups than a fine march, same answer.
-        Robots: discs, analytically.
+        (so no wall can be stepped over), then a fine march at a quarter cell around the first
+        coarse hit on the true occupancy; a beam that only grazed the dilated wall resumes its
+        coarse march past it. Several times fewer lookups than a fine march, same answer to a
+        few millimetres. Robots: discs, analytically.
         """
         res = self.grid.resolution_m
         c, s = np.cos(angles), np.sin(angles)
-        h, w = self._occ.shape
-        ox, oy = self.grid.origin_x_m, self.grid.origin_y_m
+        n = len(angles)
+        ranges = np.full(n, max_range_m)
+        start = np.zeros(n)
+        todo = np.arange(n)
         coarse = 2.0 * res
-        t = np.arange(coarse, max_range_m + coarse, coarse)
-        col = ((x - ox + np.outer(c, t)) / res).astype(np.intp)
-        row = ((y - oy + np.outer(s, t)) / res).astype(np.intp)
-        blocked = np.ones(col.shape, dtype=bool)
-        inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        blocked[inside] = self._occ_dilated[row[inside], col[inside]]
-        k = np.where(blocked.any(axis=1), blocked.argmax(axis=1), len(t))
-        near = np.where(k < len(t), t[np.minimum(k, len(t) - 1)], max_range_m)
-        fine_step = 0.125 * res
-        offs = np.arange(-coarse - 2.0 * res, 4.0 * res, fine_step)
-        ranges = np.full(len(angles), max_range_m)
-        found = self._first_hit(x, y, c, s, near[:, None] + offs[None, :])
-        ok = np.isfinite(found) & (k < len(t))
-        ranges[ok] = found[ok]
-        # beams that only grazed the dilated wall: march them finely all the way
-        graze = ~ok & (k < len(t))
-        if graze.any():
-            ts = np.arange(fine_step, max_range_m, fine_step)
-            far = self._first_hit(x, y, c[graze], s[graze], np.broadcast_to(ts, (int(graze.sum()), len(ts))))
-            ranges[graze] = np.where(np.isfinite(far), far, max_range_m)
+        chunk = np.arange(1, _CHUNK + 1) * coarse
+        window = np.arange(-coarse - res, 3.0 * res, 0.25 * res)
+        for _ in range(_MAX_SAMPLES // _CHUNK + _MAX_GRAZES):
+            if len(todo) == 0:
+                break
+            ts = start[todo, None] + chunk[None, :]
+            blocked = self._lookup(self._dil_flat, x, y, c[todo], s[todo], ts) & (ts < max_range_m)
+            k = blocked.argmax(axis=1)
+            seen = blocked[np.arange(len(todo)), k]
+            # beams with nothing in this chunk march on (or end at max range)
+            go_on = todo[~seen]
+            start[go_on] += _CHUNK * coarse
+            go_on = go_on[start[go_on] < max_range_m]
+            hit, k = todo[seen], k[seen]
+            near = start[hit] + chunk[k]
+            found = self._first_hit(x, y, c[hit], s[hit], near[:, None] + window[None, :])
+            done = np.isfinite(found)
+            ranges[hit[done]] = found[done]
+            grazed = hit[~done]  # only skimmed the dilated wall: resume past it
+            start[grazed] = near[~done] + 2.0 * res
+            todo = np.concatenate([go_on, grazed[start[grazed] < max_range_m]])
         ranges = np.minimum(ranges, max_range_m)
         for oid, o in self.robots.items():
             if oid == exclude:
@@ -273,20 +287,32 @@ class World:
             ranges = np.where((along > 0) & (perp2 < r2) & (d > 0) & (d < ranges), d, ranges)
         return ranges
 
+    def _lookup(
+        self,
+        flat: NDArray[np.bool_],
+        x: float,
+        y: float,
+        c: NDArray[np.float64],
+        s: NDArray[np.float64],
+        ts: NDArray[np.float64],
+    ) -> NDArray[np.bool_]:
+        """A padded, raveled grid at the points (x, y) + ts * (c, s).
+
+        The grids carry a border of occupied cells wider than the laser's range, so every
+        sample of a beam that starts on the map indexes inside them: no bounds checks."""
+        res = self.grid.resolution_m
+        col = ((x - self.grid.origin_x_m + ts * c[:, None]) / res).astype(np.intp)
+        row = ((y - self.grid.origin_y_m + ts * s[:, None]) / res).astype(np.intp)
+        return flat[(row + self._pad) * self._padded_w + (col + self._pad)]
+
     def _first_hit(
         self, x: float, y: float, c: NDArray[np.float64], s: NDArray[np.float64], ts: NDArray[np.float64]
     ) -> NDArray[np.float64]:
         """Per beam, the first sample distance in ``ts`` (rows) on an occupied cell, else inf."""
-        res = self.grid.resolution_m
-        h, w = self._occ.shape
         ts = np.maximum(ts, 0.0)
-        col = ((x - self.grid.origin_x_m + ts * c[:, None]) / res).astype(np.intp)
-        row = ((y - self.grid.origin_y_m + ts * s[:, None]) / res).astype(np.intp)
-        inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        occ = np.ones(col.shape, dtype=bool)
-        occ[inside] = self._occ[row[inside], col[inside]]
+        occ = self._lookup(self._occ_flat, x, y, c, s, ts)
         first = occ.argmax(axis=1)
-        hit = ts[np.arange(len(ts)), first] - 0.0625 * res
+        hit = ts[np.arange(len(ts)), first] - 0.125 * self.grid.resolution_m
         return np.where(occ.any(axis=1), hit, np.inf)
 
     def line_of_sight(self, a: tuple[float, float], b: tuple[float, float]) -> bool:

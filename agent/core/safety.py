@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from agent.config import RobotLimits
+from agent.config import RobotConfig
 from agent.coordination.messages import RobotState
 from agent.core.types import Pose2, Role, RobotId
 
@@ -22,7 +22,7 @@ YIELD_HORIZON_S = 1.5
 PRIORITY_HORIZON_S = 0.6
 
 
-def clamp(v: float, w: float, limits: RobotLimits) -> tuple[float, float]:
+def clamp(v: float, w: float, limits: RobotConfig) -> tuple[float, float]:
     """Clamp to the base's speed and turn-rate limits."""
     return (
         max(-limits.max_v_mps, min(limits.max_v_mps, v)),
@@ -62,7 +62,7 @@ def gate(
     me: RobotId,
     peers: list[RobotState],
     front_clearance_m: float,
-    limits: RobotLimits,
+    limits: RobotConfig,
     faults: bool,
 ) -> tuple[float, float]:
     """The command actually sent to the base (m/s, rad/s)."""

@@ -1,0 +1,160 @@
+"""``pe-agent``: run one robot's agent, or a whole simulated game.
+
+    pe-agent --role pursuer --id 1 --base /dev/ttyS0     one agent on a robot
+    pe-agent --sim                                       a whole game, one process per robot
+    pe-agent --sim --world-only                          just the simulated world
+    pe-agent --sim --role evader --id 0                  one agent attached to that world
+    pe-agent --sim --lockstep --seed 3                   world + agents in one process, fast
+
+Exit codes: 0 the evader was captured (or a robot agent stopped cleanly), 1 time-out, 2 error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import agent
+from agent.config import Config, ConfigError, load_config
+from agent.core.types import Role, RobotId
+from agent.maps.aria import MapFormatError
+
+EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
+
+log = logging.getLogger("pe-agent")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="pe-agent",
+        description=(
+            "Decentralized pursuit-evasion agent for Pioneer-class robots. Each robot runs one "
+            "agent; agents talk only over Eclipse Zenoh. With --sim the same agents play "
+            "against a simulated world (default: 2 pursuers, 1 evader, built-in corridor map)."
+        ),
+        epilog=(
+            "Zenoh flags follow the zenoh examples; Rerun flags follow the Rerun examples, except "
+            "that connecting to a viewer is --connect-viewer (--connect is Zenoh's). "
+            "Exit codes: 0 capture, 1 time-out, 2 error."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action="version", version=f"pe-agent {agent.__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    g = p.add_argument_group("what to run")
+    g.add_argument("--sim", action="store_true", help="play against the simulator instead of hardware")
+    g.add_argument("--role", choices=[Role.PURSUER.value, Role.EVADER.value], help="run one agent with this role")
+    g.add_argument("--id", type=int, help="the robot's id within its role (pursuers 1..N, evader 0)")
+    g.add_argument("--world-only", action="store_true", help="with --sim: run only the simulated world")
+    g.add_argument("--lockstep", action="store_true",
+                   help="with --sim: world and agents in one process, no Zenoh, as fast as possible")
+    g = p.add_argument_group("game")
+    g.add_argument("--config", type=Path, help="TOML config file ([game], [robot], [sim], [zenoh])")
+    g.add_argument("--map", help="built-in map name (corridor) or an ARIA .map / ROS .yaml file")
+    g.add_argument("--pursuers", type=int, help="number of pursuers in a simulated game (default 2)")
+    g.add_argument("--seed", type=int, help="seed of the simulated world (default 0)")
+    g.add_argument("--max-time", type=float, help="time limit in simulated seconds (default 300)")
+    g.add_argument("--game", help="game id: the Zenoh key prefix pe/<game>/... (default: per launch)")
+    g.add_argument("--speed", type=float, help="simulated seconds per wall second (default 1)")
+    g.add_argument("--localization", choices=["truth", "odometry"], default="truth",
+                   help="pose source: simulator ground truth or odometry from the start pose")
+    g.add_argument("--result-json", type=Path, help="write the game's result as JSON here")
+    g = p.add_argument_group("hardware (robot mode)")
+    g.add_argument("--base", help="P2OS base port: a device path, socket://host:port (MobileSim) or loop://")
+    g = p.add_argument_group("Zenoh (as in the zenoh examples)")
+    g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
+    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/10.0.0.11:7447 (repeatable)")
+    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
+    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="any Zenoh config path with a JSON5 value, e.g. transport/link/tx/lease:2000")
+    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file to start from")
+    g = p.add_argument_group("Rerun viewer (as in the Rerun examples)")
+    g.add_argument("--spawn", action="store_true", help="start a Rerun viewer and stream to it")
+    g.add_argument("--connect-viewer", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", metavar="URL",
+                   help="stream to a running viewer (default URL rerun+http://127.0.0.1:9876/proxy)")
+    g.add_argument("--save", type=Path, metavar="FILE.rrd", help="save the recording to a file")
+    g.add_argument("--serve", action="store_true", help="serve the recording for viewers to connect to")
+    g.add_argument("--headless", action="store_true", help="no viewer (the default)")
+    return p
+
+
+def _config_from_args(args: argparse.Namespace) -> Config:
+    game = {"map": args.map, "max_time_s": args.max_time, "game_id": args.game}
+    sim = {"seed": args.seed, "pursuers": args.pursuers, "speed": args.speed}
+    return load_config(args.config, game=game, sim=sim)
+
+
+def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if (args.role is None) != (args.id is None):
+        p.error("--role and --id go together")
+    if args.id is not None and args.id < 0:
+        p.error("--id must be non-negative")
+    if args.world_only and args.role:
+        p.error("--world-only runs no agent: drop --role/--id")
+    if (args.world_only or args.lockstep) and not args.sim:
+        p.error("--world-only and --lockstep need --sim")
+    if args.lockstep and (args.world_only or args.role):
+        p.error("--lockstep runs the whole game in one process: drop --world-only/--role")
+    if not args.sim and args.role is None:
+        p.error("give --sim for a simulated game, or --role and --id to run one robot's agent")
+    if args.pursuers is not None and args.pursuers < 1:
+        p.error("--pursuers must be at least 1")
+    if args.max_time is not None and args.max_time <= 0:
+        p.error("--max-time must be positive")
+
+
+def _install_signal_handlers(stop: threading.Event) -> None:
+    def handler(signum: int, _frame: object) -> None:
+        log.warning("signal %d: stopping", signum)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
+    args = p.parse_args(argv)
+    _check_args(p, args)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        config = _config_from_args(args)
+        if args.sim:
+            from sim_agent import launcher
+
+            if args.lockstep:
+                return launcher.run_lockstep(config, args)
+            if args.world_only:
+                return launcher.run_world(config, args)
+            if args.role:
+                return launcher.run_agent(config, args, RobotId(Role(args.role), args.id))
+            return launcher.run_game(config, args)
+        return _run_robot(config, args)
+    except (ConfigError, MapFormatError, ValueError) as e:
+        print(f"pe-agent: error: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        return EXIT_ERROR
+
+
+def _run_robot(config: Config, args: argparse.Namespace) -> int:
+    """One agent on real hardware (drivers from the robot's config and the command line)."""
+    if not args.base:
+        raise ConfigError("robot mode needs the base port: --base /dev/ttyS0 (or socket://host:8101)")
+    from agent.robot import run_robot
+
+    stop = threading.Event()
+    _install_signal_handlers(stop)
+    return run_robot(config, args, RobotId(Role(args.role), args.id), stop)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

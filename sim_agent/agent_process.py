@@ -1,0 +1,109 @@
+"""One agent with simulated drivers, attached over Zenoh to a running world process.
+
+``pe-agent --sim --role pursuer --id 1``: the same core, runner and Zenoh bus as on a robot;
+only the drivers differ. The world's sensor frames are the clock: the runner ticks once per
+frame at the frame's simulated time, so a slow host slows the game instead of breaking it.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import zenoh
+
+from agent.config import Config
+from agent.coordination import keys
+from agent.core.step import build_context, initial_state
+from agent.core.types import Role, RobotId
+from agent.maps.loader import load_map
+from agent.runtime import AgentRunner, Visualizer
+from agent.transport.zenoh_bus import ZenohBus
+from sim_agent.sensor_frames import FrameError, SensorFrame, decode_frame, encode_command
+from sim_agent.sim_drivers import RobotIO, SimBase, SimCamera, SimLaser
+
+log = logging.getLogger(__name__)
+
+FRAME_QUEUE = 64
+FIRST_FRAME_TIMEOUT_S = 120.0
+FRAME_GAP_TIMEOUT_S = 10.0
+TICKS_AFTER_GAME_OVER = 5
+
+
+def run_sim_agent(
+    config: Config,
+    me: RobotId,
+    session: zenoh.Session,
+    stop: threading.Event,
+    localization: str = "truth",
+    viz: Visualizer | None = None,
+) -> int:
+    """Run until the game is over (0), the world goes silent (1) or ``stop`` is set (0)."""
+    game = config.game.game_id
+    frames: queue.Queue[SensorFrame] = queue.Queue(maxsize=FRAME_QUEUE)
+    bad = 0
+
+    def on_frame(sample: zenoh.Sample) -> None:
+        nonlocal bad
+        try:
+            f = decode_frame(sample.payload.to_bytes())
+        except FrameError:
+            bad += 1
+            return
+        try:
+            frames.put_nowait(f)
+        except queue.Full:  # the runner fell behind: drop the oldest, keep the newest
+            try:
+                frames.get_nowait()
+            except queue.Empty:
+                pass
+            frames.put_nowait(f)
+
+    cmd_pub = session.declare_publisher(keys.sim_topic(game, me, "cmd"), express=True)
+    sub = session.declare_subscriber(keys.sim_topic(game, me, "sensors"), on_frame)
+    io = RobotIO(
+        send_velocity=lambda v, w: cmd_pub.put(encode_command(v, w)),
+        send_pan=lambda p: cmd_pub.put(encode_command(pan_rad=p)),
+    )
+    bus = ZenohBus(session, game, me)
+    grid = load_map(config.game.map, config.sim.map_resolution_m)
+    runner: AgentRunner | None = None
+    after = 0
+    last_frame = time.monotonic()
+    try:
+        while not stop.is_set():
+            try:
+                f = frames.get(timeout=0.5)
+            except queue.Empty:
+                patience = FRAME_GAP_TIMEOUT_S if runner else FIRST_FRAME_TIMEOUT_S
+                if time.monotonic() - last_frame > patience:
+                    log.error("%s: no sensor frames from the world for %.0f s; giving up", me, patience)
+                    return 1
+                continue
+            last_frame = time.monotonic()
+            if runner is None:
+                ctx = build_context(me, config, grid, f.start, localization, config.sim.seed)
+                camera = SimCamera(io) if me.role is Role.PURSUER else None
+                runner = AgentRunner(initial_state(ctx), SimBase(io), SimLaser(io), camera, bus, viz)
+                log.info("%s: first frame at t=%.1f s, playing", me, f.time_s)
+            io.odometry.append(f.odometry)
+            if f.scan is not None:
+                io.scans.append(f.scan)
+            if f.detections is not None:
+                io.detections.append(f.detections)
+            runner.tick(f.time_s)
+            if runner.state.game_over is not None:
+                after += 1
+                if after >= TICKS_AFTER_GAME_OVER:
+                    return 0
+        return 0
+    finally:
+        if runner is not None:
+            runner.base.stop()
+            if runner.step_times_s:
+                log.info("%s: %d ticks, bus invalid=%d", me, len(runner.step_times_s), bus.invalid)
+        sub.undeclare()
+        bus.close()
+
