@@ -903,9 +903,9 @@ class SickLmsDriver:
                     self._initialise()
                     self._stream()
                 except _SensorRestarted as e:
-                    self._set_fault(str(e), ProtocolError)
+                    self._set_fault(str(e))
                 except (serial.SerialException, OSError) as e:
-                    self._set_fault(f"link to {cfg.port} lost ({e}); reconnecting", DeviceNotFound)
+                    self._set_fault(f"link to {cfg.port} lost ({e}); reconnecting")
                     self._drop_link()
                     self._sleep(cfg.retry_delay_s)
                 except DriverError as e:
@@ -948,6 +948,7 @@ class SickLmsDriver:
         """Best effort on the way out: stop continuous output, then close the port."""
         link = self._link
         self._streaming.clear()
+        self._fault = "closed"
         if link is None:
             return
         try:
@@ -957,7 +958,6 @@ class SickLmsDriver:
             log.warning("could not stop LMS output on %s: %s", self._cfg.port, e)
         finally:
             self._drop_link()
-            self._fault = "closed"
 
     def _stop_stream(self, link: _Link) -> None:
         request = build_telegram(Command.MODE, bytes((Mode.REQUEST,)), self._cfg.address)
@@ -1128,9 +1128,7 @@ class SickLmsDriver:
         while True:
             item = self._next(deadline)
             if item is None:
-                raise _NoAnswer(
-                    f"no scan from the LMS on {cfg.port} for {cfg.scan_timeout_s:.1f} s; re-initialising"
-                )
+                raise _NoAnswer(f"no scan from the LMS on {cfg.port} for {cfg.scan_timeout_s:.1f} s")
             t_rx, size, tel = item
             if tel.command == Reply.VALUES and tel.address is not None:
                 try:
