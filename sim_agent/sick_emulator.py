@@ -92,9 +92,6 @@ def scan_period_s(variant: Variant, baud: int, telegram_bytes: int | None = None
 class _Line:
     """One host connection: a byte pipe plus what the emulator knows of the host's rate."""
 
-    def fileno(self) -> int:
-        raise NotImplementedError
-
     def read(self, wait_s: float) -> bytes | None:
         """Bytes from the host within ``wait_s`` (b"" if none); None once the host is gone."""
         raise NotImplementedError
@@ -120,9 +117,6 @@ class _TcpLine(_Line):
         sock.settimeout(1.0)  # bounds sendall() when the host stops reading
         self._sock = sock
         self._declared: int | None = None
-
-    def fileno(self) -> int:
-        return self._sock.fileno()
 
     def read(self, wait_s: float) -> bytes | None:
         try:
@@ -155,17 +149,14 @@ class _TcpLine(_Line):
 
 class _PtyLine(_Line):
     _SPEEDS: ClassVar[Mapping[int, int]] = MappingProxyType(
-        {getattr(termios, f"B{b}"): b for b in BAUD_MODES}
-    )
+        {getattr(termios, f"B{b}"): b for b in BAUD_MODES if hasattr(termios, f"B{b}")}
+    )  # termios speed code -> baud (some platforms lack B500000)
 
     def __init__(self) -> None:
         self.master, self._slave = os.openpty()
         tty.setraw(self._slave)  # no echo or line editing before the host opens the port
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self._slave)
-
-    def fileno(self) -> int:
-        return self.master
 
     def read(self, wait_s: float) -> bytes | None:
         try:
