@@ -3,7 +3,8 @@
 * Kinematics: the unicycle of the paper's eq. (2), integrated exactly over each 100 ms step
   (MobileSim's cycle) after the commanded speeds pass the Pioneer's acceleration limits.
 * Collisions: a robot whose next pose would overlap a wall (clearance below its radius) or
-  another robot stays where it is with zero speed; each new contact is counted once.
+  another robot stays where it is with zero speed; each contact is counted once, until the
+  two are 10 cm apart again.
 * Odometry: the true motion increments with multiplicative Gaussian error (0.75 % by
   default, as MobileSim), integrated in the robot's odometric frame.
 * Laser: SICK LMS-like, ``laser_beams`` beams over ``laser_fov_rad``, ray cast on the grid and
@@ -39,6 +40,7 @@ from agent.maps.grid import OccupancyGrid
 from agent.maps.regions import clearance_m
 
 DT_S = 0.1
+_RELEASE_M = 0.1  # a contact ends once the robots (or robot and wall) are this far apart again
 _MAX_GRAZES = 12  # coarse restarts per scan; a beam still grazing after these reads max range
 _CHUNK = 40  # coarse samples marched per beam and round (beams stop marching once they hit)
 _MAX_SAMPLES = 1000
@@ -159,24 +161,32 @@ class World:
                     new = r.pose
                 r.v_mps = 0.0
             else:
-                r.touching, r.stalled = "", False
+                r.stalled = False
+                if r.touching == "wall" and self._clearance_at(new) > r.radius_m + _RELEASE_M:
+                    r.touching = ""
+                if r.touching == "robot" and not any(rid in pair for pair in self._touching_pairs):
+                    r.touching = ""
             self._integrate_odometry(r, new)
             r.path_length_m += r.pose.distance_to(new)
             r.pose = new
         self._touching_pairs = {
             (a, b) for a, b in self._touching_pairs
-            if self.robots[a].pose.distance_to(self.robots[b].pose) < self.robots[a].radius_m + self.robots[b].radius_m + 0.02
+            if self.robots[a].pose.distance_to(self.robots[b].pose)
+            < self.robots[a].radius_m + self.robots[b].radius_m + _RELEASE_M
         }
         self.time_s = round(self.time_s + DT_S, 9)
         self.steps += 1
         self.min_pursuer_separation_m = min(self.min_pursuer_separation_m, self._pursuer_separation())
 
-    def _pose_free(self, r: SimRobot, pose: Pose2) -> bool:
+    def _clearance_at(self, pose: Pose2) -> float:
         row, col = self.grid.to_cell(pose.x_m, pose.y_m)
         h, w = self._clear.shape
         if not (0 <= row < h and 0 <= col < w):
-            return False
-        return bool(self._clear[row, col] >= r.radius_m)
+            return 0.0
+        return float(self._clear[row, col])
+
+    def _pose_free(self, r: SimRobot, pose: Pose2) -> bool:
+        return self._clearance_at(pose) >= r.radius_m
 
     def _integrate_odometry(self, r: SimRobot, new: Pose2) -> None:
         old = r.pose

@@ -113,7 +113,11 @@ def _read_other(image: Path) -> NDArray[np.uint8]:
 
 
 def save_ros_map(grid: OccupancyGrid, yaml_path: str | Path) -> Path:
-    """Write ``grid`` as ``<name>.yaml`` + ``<name>.pgm`` (nav2 map_saver trinary values)."""
+    """Write ``grid`` as ``<name>.yaml`` + ``<name>.pgm`` (map_saver trinary values 254/0/205).
+
+    free_thresh is written as 0.196 (ROS 1 map_saver), not nav2's 0.25: with 0.25 the
+    unknown grey 205 (p = 0.196) would read back as free.
+    """
     yaml_path = Path(yaml_path)
     pgm = yaml_path.with_suffix(".pgm")
     img = np.full(grid.shape, 205, dtype=np.uint8)
@@ -125,6 +129,6 @@ def save_ros_map(grid: OccupancyGrid, yaml_path: str | Path) -> Path:
     yaml_path.write_text(
         f"image: {pgm.name}\nresolution: {grid.resolution_m:.6f}\n"
         f"origin: [{grid.origin_x_m:.6f}, {grid.origin_y_m:.6f}, 0.000000]\n"
-        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.25\n"
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
     )
     return yaml_path

@@ -1,0 +1,66 @@
+"""The command line: help, argument errors, config errors, lock-step result JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from agent.cli import main
+from agent.config import ConfigError, load_config
+
+
+def test_help_explains_the_modes(capsys: pytest.CaptureFixture[str]) -> None:
+    """--help names the modes and the Zenoh and Rerun flags."""
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--sim", "--lockstep", "--world-only", "--connect", "--no-multicast-scouting", "--spawn",
+                 "--save", "--result-json", "--map", "--pursuers"):
+        assert flag in text
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["--role", "pursuer"], ["--world-only"], ["--sim", "--lockstep", "--role", "pursuer", "--id", "1"], []],
+)
+def test_inconsistent_arguments_exit_2(argv: list[str]) -> None:
+    """Contradictory or missing mode flags are usage errors (exit 2)."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+
+
+def test_missing_map_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """A map that does not exist gives exit 2 and a message naming it."""
+    assert main(["--sim", "--lockstep", "--map", str(tmp_path / "none.map")]) == 2
+    assert "none.map" in capsys.readouterr().err
+
+
+def test_config_file_errors_name_the_key(tmp_path: Path) -> None:
+    """Unknown keys and wrong types in a TOML config are refused with the key's name."""
+    p = tmp_path / "c.toml"
+    p.write_text("[game]\ncapture_radius = 1.0\n")
+    with pytest.raises(ConfigError, match="capture_radius"):
+        load_config(p)
+    p.write_text("[sim]\npursuers = 'two'\n")
+    with pytest.raises(ConfigError, match="sim.pursuers"):
+        load_config(p)
+    p.write_text("[game]\ncapture_radius_m = 1.2\n[zenoh]\n'scouting/multicast/enabled' = false\n")
+    cfg = load_config(p, game={"max_time_s": 50.0})
+    assert cfg.game.capture_radius_m == 1.2 and cfg.game.max_time_s == 50.0
+    assert cfg.zenoh == {"scouting/multicast/enabled": False}
+
+
+def test_lockstep_writes_the_result_json(tmp_path: Path) -> None:
+    """--result-json holds the documented fields; exit code follows capture/time-out."""
+    out = tmp_path / "r.json"
+    code = main(["--sim", "--lockstep", "--seed", "3", "--max-time", "20", "--result-json", str(out)])
+    r = json.loads(out.read_text())
+    assert code == (0 if r["captured"] else 1)
+    for key in ("captured", "capture_time_s", "captured_by", "sim_time_s", "robot_wall_collisions",
+                "robot_robot_collisions", "min_pursuer_separation_m", "path_length_m", "seed", "map", "version"):
+        assert key in r
+    assert r["seed"] == 3 and r["map"] == "corridor"

@@ -1,0 +1,85 @@
+"""Team message codec: round trips and rejection of malformed or foreign messages."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from agent.coordination import messages as wire
+from agent.coordination.messages import EvaderReport, GameOver, MessageError, RobotState
+from agent.core.types import Pose2, Role, RobotId
+
+P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)
+SAMPLES = [
+    RobotState(P1, 12.5, Pose2(1.0, -2.0, 0.5), 0.4, -0.1, "pursue", (3.0, 4.0), (1, 5, 9)),
+    RobotState(E0, 0.0, Pose2(0.0, 0.0, 0.0), 0.0, 0.0, "wander"),
+    EvaderReport(P1, 3.2, Pose2(1.0, 1.0, 0.0), (4.0, 5.0), (0.1, 0.0, 0.0, 0.2), 0.3, 1.0, 8.0),
+    EvaderReport(P1, 3.3, Pose2(1.0, 1.0, 0.0), None),
+    GameOver(E0, 71.2, "capture", P1, 0.79),
+    GameOver(RobotId(Role.WORLD, 0), 300.0, "timeout"),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES)
+def test_round_trip(msg: wire.Message) -> None:
+    """encode then decode gives the same message back."""
+    assert wire.decode(wire.encode(msg, "g1"), "g1") == msg
+
+
+def test_foreign_game_and_version_are_rejected() -> None:
+    """A message of another game, or of another protocol version, is refused."""
+    payload = wire.encode(SAMPLES[0], "g1")
+    with pytest.raises(MessageError, match="game"):
+        wire.decode(payload, "g2")
+    d = msgpack.unpackb(payload)
+    d["v"] = 99
+    with pytest.raises(MessageError, match="version"):
+        wire.decode(msgpack.packb(d), "g1")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("pose", [1.0, 2.0], "pose"),
+        ("pose", [1.0, math.nan, 0.0], "finite"),
+        ("vel", "fast", "vel"),
+        ("phase", "dancing", "phase"),
+        ("from", "robot/1", "robot id"),
+        ("visited", [1, -2], "visited"),
+        ("type", "hello", "unknown message type"),
+        ("t", True, "finite number"),
+    ],
+)
+def test_malformed_fields_are_rejected(field: str, value: object, match: str) -> None:
+    """Each wrong field type or value gives a MessageError that says which field."""
+    d = msgpack.unpackb(wire.encode(SAMPLES[0], "g1"))
+    d[field] = value
+    with pytest.raises(MessageError, match=match):
+        wire.decode(msgpack.packb(d), "g1")
+
+
+@given(st.binary(max_size=300))
+def test_garbage_never_raises_anything_but_message_error(data: bytes) -> None:
+    """Arbitrary bytes either decode or raise MessageError, never anything else."""
+    try:
+        wire.decode(data, "g1")
+    except MessageError:
+        pass
+
+
+@given(st.dictionaries(st.sampled_from(["v", "game", "from", "t", "type", "pose", "vel", "phase", "pos", "cam",
+                                        "observer", "reason", "by", "dist", "visited", "target"]),
+                       st.one_of(st.none(), st.integers(), st.floats(), st.text(max_size=8),
+                                 st.lists(st.floats(), max_size=4)), max_size=16))
+def test_wrong_shapes_never_raise_anything_but_message_error(d: dict[str, object]) -> None:
+    """Well-formed msgpack maps with wrong contents are rejected cleanly."""
+    d.setdefault("v", 1)
+    d.setdefault("game", "g1")
+    try:
+        wire.decode(msgpack.packb(d), "g1")
+    except MessageError:
+        pass

@@ -1,0 +1,146 @@
+"""Agents as separate processes over Zenoh on loopback (multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from agent.coordination import keys
+from agent.coordination import messages as wire
+from agent.coordination.messages import RobotState
+from agent.core.types import Pose2, Role, RobotId
+from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+
+P1, P2 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2)
+CLI = [sys.executable, "-m", "agent.cli"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+CHILD_BUS = """
+import sys, time, zenoh
+from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+from agent.coordination.messages import RobotState
+from agent.core.types import Pose2, Role, RobotId
+s = zenoh.open(make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True))
+bus = ZenohBus(s, "t1", RobotId(Role.PURSUER, 2))
+for k in range(600):
+    bus.publish(RobotState(bus.me, k * 0.1, Pose2(1.0, 2.0, 0.0), 0.0, 0.0, "search"))
+    time.sleep(0.05)
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.timeout(60)
+def test_bus_delivers_rejects_garbage_and_notices_a_killed_peer() -> None:
+    """Messages arrive; garbage is counted and dropped; SIGKILL of a peer is noticed < 1 s."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    session = zenoh.open(make_zenoh_config(listen=[ep], no_multicast_scouting=True))
+    bus = ZenohBus(session, "t1", P1)
+    child = subprocess.Popen([sys.executable, "-c", CHILD_BUS, ep], env=ENV)
+    try:
+        got: list[RobotState] = []
+        deadline = time.monotonic() + 30
+        while not got and time.monotonic() < deadline:
+            got = [m for m in bus.drain().messages if isinstance(m, RobotState)]
+            time.sleep(0.05)
+        assert got and got[0].sender == P2
+        session.put(keys.robot_topic("t1", P2, "state"), b"\x93garbage")
+        session.put(keys.robot_topic("t1", P2, "state"), wire.encode(got[0], "other-game"))
+        deadline = time.monotonic() + 5
+        while bus.invalid < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert bus.invalid == 2
+        child.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        lost: list[RobotId] = []
+        while not lost and time.monotonic() - killed < 5:
+            lost = bus.drain().lost
+            time.sleep(0.01)
+        assert lost == [P2]
+        assert time.monotonic() - killed < 1.0
+    finally:
+        child.kill()
+        child.wait(timeout=10)
+        bus.close()
+
+
+@pytest.mark.timeout(240)
+def test_multiprocess_game_ends_in_capture(tmp_path: Path) -> None:
+    """`pe-agent --sim` (world + 3 agent processes over Zenoh) ends in capture, exit code 0."""
+    out = tmp_path / "result.json"
+    proc = subprocess.run(
+        [*CLI, "--sim", "--seed", "1", "--speed", "4", "--result-json", str(out)],
+        env=ENV, capture_output=True, text=True, timeout=220,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert r["captured"] is True and r["robot_robot_collisions"] == 0
+    assert "CAPTURED" in proc.stdout
+
+
+@pytest.mark.timeout(240)
+def test_killing_a_pursuer_mid_game(tmp_path: Path) -> None:
+    """Kill pursuer 2 mid-game: pursuer 1 notices through liveliness within 1 s and plays on."""
+    game = f"kill{os.getpid()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--sim", "--game", game, "--seed", "2", "--speed", "4", "--max-time", "150", "--no-multicast-scouting"]
+    out = tmp_path / "r.json"
+    procs = {"world": subprocess.Popen([*CLI, *common, "--world-only", "--listen", ep, "--result-json", str(out)],
+                                       env=ENV, stderr=subprocess.DEVNULL)}
+    for role, n in (("pursuer", 1), ("pursuer", 2), ("evader", 0)):
+        procs[f"{role}{n}"] = subprocess.Popen(
+            [*CLI, *common, "--role", role, "--id", str(n), "--connect", ep, "--listen", "tcp/127.0.0.1:0"],
+            env=ENV, stderr=subprocess.PIPE, text=True,
+        )
+    noticed: list[float] = []
+
+    def watch() -> None:
+        stream = procs["pursuer1"].stderr
+        assert stream is not None
+        for line in stream:
+            if "peer pursuer/2 lost" in line and not noticed:
+                noticed.append(time.monotonic())
+
+    threading.Thread(target=watch, daemon=True).start()
+    statuses: list[dict[str, object]] = []
+    session = zenoh.open(make_zenoh_config(connect=[ep], no_multicast_scouting=True))
+    sub = session.declare_subscriber(keys.sim_status(game), lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes())))
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not any(float(s["t"]) > 20.0 for s in statuses):  # type: ignore[arg-type]
+            time.sleep(0.1)
+        assert statuses, "the world never reported status"
+        procs["pursuer2"].send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        assert procs["world"].wait(timeout=150) in (0, 1)
+        assert noticed and noticed[0] - killed < 1.0
+        after = [s for s in statuses if "pursuer/2" not in s["active"]]  # type: ignore[operator]
+        assert after, "the world never took the dead pursuer out"
+        r = json.loads(out.read_text())
+        assert r["path_length_m"]["pursuer/1"] > 10.0
+    finally:
+        sub.undeclare()
+        session.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
