@@ -225,11 +225,11 @@ def test_deadman_stops_a_robot_whose_caller_went_silent(
     emulator: P2osEmulator, robot: KinematicPort
 ) -> None:
     with P2osBase.open(fast_config(emulator.url, command_timeout_s=0.3)) as b:
+        t0 = time.monotonic()
         b.command_velocity(0.2, 0.0)
         assert wait_until(lambda: robot.last_command == pytest.approx((0.2, 0.0)))
-        t0 = time.monotonic()
         assert wait_until(lambda: robot.last_command == (0.0, 0.0), timeout_s=2.0)
-        assert time.monotonic() - t0 >= 0.2
+        assert time.monotonic() - t0 >= 0.3
         assert emulator.stats().watchdog_trips == 0  # the driver, not the firmware, stopped it
 
 
@@ -293,12 +293,12 @@ def test_lost_link_commands_the_robot_to_stop(
     muted_at = time.monotonic()
     emulator.mute()  # the robot still obeys but sends nothing: the driver must give up on it
     assert wait_until(lambda: base.fault is not None and "no packet" in base.fault)
-    zero_vel = [
-        c
-        for t, c in emulator.stats().recent
-        if t > muted_at and c.number == Cmd.VEL and c.value == 0
-    ]
-    assert zero_vel, "the driver did not send VEL 0 on losing the link"
+
+    def stop_received() -> bool:
+        recent = emulator.stats().recent
+        return any(t > muted_at and c.number == Cmd.VEL and c.value == 0 for t, c in recent)
+
+    assert wait_until(stop_received, timeout_s=2.0), "no VEL 0 on losing the link"
     emulator.mute(False)
     assert wait_until(lambda: base.fault is None)
 

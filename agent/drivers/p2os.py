@@ -1287,11 +1287,11 @@ class P2osConnection:
 
     def close(self) -> None:
         """Zero velocity, disable motors, CLOSE, release the port. Idempotent."""
+        self._stop.set()  # first, so a connect() in progress gives up and frees the lock
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._stop.set()
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=2.0 + self.config.poll_s)
@@ -1308,6 +1308,9 @@ class P2osConnection:
         self.connect()
         return self
 
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def _shutdown(self, port: serial.SerialBase) -> None:
         """Leave the robot safe: zero velocity, motors off, CLOSE; then release the port."""
         if self._session:
@@ -1318,9 +1321,6 @@ class P2osConnection:
                 log.warning("could not send the shutdown sequence to %s: %s", self.config.url, e)
         self._session = False
         self._close_port(port)
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # -- registration -------------------------------------------------------------------------
 
@@ -1571,14 +1571,15 @@ class P2osConnection:
                 self.send(command(Cmd.PULSE))
 
     def _lose_link(self, port: serial.SerialBase, reason: str) -> None:
-        with self._lock:
-            self._session = False
-            self._fault = f"link to {self.config.url} lost ({reason}); reconnecting"
-        log.warning("%s", self._fault)
+        """Tell the robot to stop (it may still hear us), then drop the port."""
+        self._session = False
         try:
             self._write(port, _ZERO_VELOCITY)
         except (serial.SerialException, OSError):
             log.debug("could not send stop on the lost link")
+        with self._lock:
+            self._fault = f"link to {self.config.url} lost ({reason}); reconnecting"
+        log.warning("%s", self._fault)
         self._close_port(port)
 
     def _reconnect(self) -> serial.SerialBase | None:
