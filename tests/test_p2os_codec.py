@@ -442,8 +442,10 @@ def test_block_commands_round_trip(number: int, data: bytes) -> None:
 @given(st.integers(-300, 300), st.integers(-300, 300))
 def test_vel2_round_trips_with_clamp(left: int, right: int) -> None:
     (payload,) = PacketReader().feed(vel2(left, right))
-    clamp = lambda u: max(-127, min(127, u))  # noqa: E731
-    assert vel2_units(decode_command(payload)) == (clamp(left), clamp(right))
+    assert vel2_units(decode_command(payload)) == (
+        max(-127, min(127, left)),
+        max(-127, min(127, right)),
+    )
 
 
 @given(st.integers(-127, 127), st.integers(-127, 127))
@@ -488,7 +490,7 @@ def sips(draw: st.DrawFn) -> Sip:
         flags=draw(_u16),
         compass_raw=draw(_u8),
         sonars=tuple(draw(st.lists(st.tuples(_u8, _u16), max_size=32))),
-        **{name: tail[name] for name in _TAIL_NAMES[:n_tail]},
+        **{name: tail[name] for name in _TAIL_NAMES[:n_tail]},  # type: ignore[arg-type]
     )
 
 

@@ -15,6 +15,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pytest
@@ -45,6 +46,8 @@ from sim_agent.p2os_emulator import P2osEmulator
 
 pytestmark = pytest.mark.timeout(30)
 
+T = TypeVar("T")
+
 
 class KinematicPort:
     """Test double for SimRobotPort: an ideal unicycle that follows commands at once."""
@@ -59,6 +62,7 @@ class KinematicPort:
         self.commands: list[tuple[float, float]] = []
         self.truth_offset = Pose2(2.0, -1.0, 0.5)
         self.scan_ranges_m = scan_ranges_m
+        self.stalled = False
 
     def _advance(self) -> None:
         now = time.monotonic()
@@ -84,7 +88,9 @@ class KinematicPort:
     def latest_odometry(self) -> Odometry:
         with self._lock:
             self._advance()
-            return Odometry(self._t, self._pose, self._v, self._w, battery_v=12.7)
+            return Odometry(
+                self._t, self._pose, self._v, self._w, stalled=self.stalled, battery_v=12.7
+            )
 
     def latest_scan(self) -> LaserScan | None:
         if self.scan_ranges_m is None:
@@ -107,6 +113,12 @@ def wait_until(predicate: Callable[[], object], timeout_s: float = 5.0) -> bool:
             return True
         time.sleep(0.02)
     return bool(predicate())
+
+
+def gather(poll: Callable[[], list[T]], into: list[T]) -> bool:
+    """Append what ``poll`` returns to ``into``; True once anything has been gathered."""
+    into.extend(poll())
+    return bool(into)
 
 
 def fast_config(url: str, **overrides: object) -> P2osConfig:
@@ -202,6 +214,13 @@ def test_odometry_comes_back_in_si_units(base: P2osBase, robot: KinematicPort) -
     assert last.battery_v == pytest.approx(12.7) and not last.stalled and last.truth is None
 
 
+def test_stall_reaches_odometry(base: P2osBase, robot: KinematicPort) -> None:
+    robot.stalled = True  # e.g. pushing into a wall: MobileSim sets both wheel bits
+    assert wait_until(lambda: any(r.stalled for r in base.poll()))
+    sip = base.last_sip
+    assert sip is not None and sip.stall_left and sip.stall_right
+
+
 def test_ground_truth_from_simstat(emulator: P2osEmulator, robot: KinematicPort) -> None:
     with P2osBase.open(fast_config(emulator.url, sim_truth=True)) as b:
         assert wait_until(lambda: any(r.truth is not None for r in b.poll()))
@@ -278,7 +297,7 @@ def test_reconnects_after_the_emulator_restarts(
     assert base.connection.reconnects == 1
     assert wait_until(lambda: emulator.stats().motors_enabled)  # re-enabled after reconnect
     after: list[Odometry] = []
-    assert wait_until(lambda: bool(after.extend(base.poll()) or after))
+    assert wait_until(lambda: gather(base.poll, after))
     # The odometric frame stays continuous although the new session restarted at zero.
     assert after[0].pose.x_m == pytest.approx(before[-1].pose.x_m, abs=0.03)
     base.command_velocity(0.2, 0.0)
@@ -319,7 +338,7 @@ def test_laser_view_assembles_scans(emulator: P2osEmulator, robot: KinematicPort
         laser = MobileSimLaser(b.connection)
         assert isinstance(laser, LaserDriver)
         scans: list[LaserScan] = []
-        assert wait_until(lambda: bool(scans.extend(laser.poll()) or scans))
+        assert wait_until(lambda: gather(laser.poll, scans))
         scan = scans[0]
         assert len(scan.ranges_m) == 181
         assert scan.angle_min_rad == pytest.approx(-math.pi / 2)
@@ -333,7 +352,7 @@ def test_laser_view_assembles_scans(emulator: P2osEmulator, robot: KinematicPort
         assert wait_until(lambda: emulator.stats().laser_mode == 0)
         ext = MobileSimLaser(b.connection, extended=True, resolution_deg=0.5)
         scans.clear()
-        assert wait_until(lambda: bool(scans.extend(ext.poll()) or scans))
+        assert wait_until(lambda: gather(ext.poll, scans))
         assert len(scans[0].ranges_m) == 361
         assert scans[0].ranges_m[10] == scans[0].max_range_m
         ext.close()
