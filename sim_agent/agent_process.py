@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 FRAME_QUEUE = 64
 FIRST_FRAME_TIMEOUT_S = 120.0
 FRAME_GAP_TIMEOUT_S = 10.0
-TICKS_AFTER_GAME_OVER = 5
+TICKS_AFTER_GAME_OVER = 1
 
 
 def run_sim_agent(

@@ -41,9 +41,7 @@ from agent.maps.regions import clearance_m
 
 DT_S = 0.1
 _RELEASE_M = 0.1  # a contact ends once the robots (or robot and wall) are this far apart again
-_MAX_GRAZES = 12  # coarse restarts per scan; a beam still grazing after these reads max range
-_CHUNK = 40  # coarse samples marched per beam and round (beams stop marching once they hit)
-_MAX_SAMPLES = 1000
+_CANDIDATES = 8  # blocked coarse samples checked finely per beam before a full fine march
 
 
 @dataclass(slots=True)
@@ -252,39 +250,35 @@ class World:
         """Ranges along ``angles`` from (x, y); ``max_range_m`` where nothing is hit.
 
         Walls: a coarse march at two cells per sample on the occupancy dilated by two cells
-        (so no wall can be stepped over), then a fine march at a quarter cell around the first
-        coarse hit on the true occupancy; a beam that only grazed the dilated wall resumes its
-        coarse march past it. Several times fewer lookups than a fine march, same answer to a
-        few millimetres. Robots: discs, analytically.
+        (so no wall can be stepped over), then a fine march at a quarter cell on the true
+        occupancy over the coarse steps that end in the first few dilated samples (a beam can
+        run inside the dilated band of a wall it grazes), all beams at once. Several times fewer
+        lookups than a fine march, the same answer to a few millimetres. Robots: discs.
         """
         res = self.grid.resolution_m
         c, s = np.cos(angles), np.sin(angles)
         n = len(angles)
-        ranges = np.full(n, max_range_m)
-        start = np.zeros(n)
-        todo = np.arange(n)
         coarse = 2.0 * res
-        chunk = np.arange(1, _CHUNK + 1) * coarse
-        window = np.arange(-coarse - res, 3.0 * res, 0.25 * res)
-        for _ in range(_MAX_SAMPLES // _CHUNK + _MAX_GRAZES):
-            if len(todo) == 0:
-                break
-            ts = start[todo, None] + chunk[None, :]
-            blocked = self._lookup(self._dil_flat, x, y, c[todo], s[todo], ts) & (ts < max_range_m)
-            k = blocked.argmax(axis=1)
-            seen = blocked[np.arange(len(todo)), k]
-            # beams with nothing in this chunk march on (or end at max range)
-            go_on = todo[~seen]
-            start[go_on] += _CHUNK * coarse
-            go_on = go_on[start[go_on] < max_range_m]
-            hit, k = todo[seen], k[seen]
-            near = start[hit] + chunk[k]
-            found = self._first_hit(x, y, c[hit], s[hit], near[:, None] + window[None, :])
-            done = np.isfinite(found)
-            ranges[hit[done]] = found[done]
-            grazed = hit[~done]  # only skimmed the dilated wall: resume past it
-            start[grazed] = near[~done] + 2.0 * res
-            todo = np.concatenate([go_on, grazed[start[grazed] < max_range_m]])
+        steps = np.arange(coarse, max_range_m + coarse, coarse)
+        blocked = self._lookup(self._dil_flat, x, y, c, s, np.broadcast_to(steps, (n, len(steps))))
+        # a wall hit at t lies within one coarse step before the first blocked sample after t,
+        # so checking the steps before the first few blocked samples, in order, finds it
+        first = np.argsort(~blocked, axis=1, kind="stable")[:, :_CANDIDATES]
+        valid = np.take_along_axis(blocked, first, axis=1)
+        fine = 0.25 * res
+        window = np.arange(-coarse + fine, fine / 2, fine)
+        ts = (steps[first][:, :, None] + window[None, None, :]).reshape(n, -1)
+        occ = self._lookup(self._occ_flat, x, y, c, s, np.maximum(ts, 0.0))
+        occ &= np.repeat(valid, len(window), axis=1) & (ts > 0.0)
+        j = occ.argmax(axis=1)
+        has = occ[np.arange(n), j]
+        ranges = np.where(has, ts[np.arange(n), j] - fine / 2, max_range_m)
+        # beams that skimmed more dilated walls than we looked at: march them finely
+        rest = ~has & valid[:, -1]
+        if rest.any():
+            fine = np.arange(0.25 * res, max_range_m, 0.25 * res)
+            far = self._first_hit(x, y, c[rest], s[rest], np.broadcast_to(fine, (int(rest.sum()), len(fine))))
+            ranges[rest] = np.where(np.isfinite(far), far, max_range_m)
         ranges = np.minimum(ranges, max_range_m)
         for oid, o in self.robots.items():
             if oid == exclude:

@@ -161,7 +161,7 @@ class WorldServer:
             self._apply_inputs()
             if self.referee.over is not None:
                 linger += 1
-                if linger > 2:  # the robots heard it and stopped where they were
+                if linger > 3:  # the robots heard it and stopped where they were
                     break
             self.world.step()
             timeout = self.referee.check_time()

@@ -107,15 +107,16 @@ class PlanningGrid:
         return tuple(pts)
 
     def segment_clear(self, a: Point, b: Point) -> bool:
-        """True when every sample along a-b lies on a traversable cell."""
-        n = max(2, int(math.hypot(b[0] - a[0], b[1] - a[1]) / (0.5 * self.resolution_m)) + 1)
-        t = np.linspace(0.0, 1.0, n)
-        col = ((a[0] + (b[0] - a[0]) * t - self.origin_x_m) / self.resolution_m).astype(np.intp)
-        row = ((a[1] + (b[1] - a[1]) * t - self.origin_y_m) / self.resolution_m).astype(np.intp)
+        """True when every sample (half a cell apart) along a-b lies on a traversable cell."""
+        length = math.hypot(b[0] - a[0], b[1] - a[1])
+        n = int(length / (0.5 * self.resolution_m)) + 2
+        t = np.arange(n) * (1.0 / (n - 1))
+        col = ((a[0] - self.origin_x_m) + (b[0] - a[0]) * t) * (1.0 / self.resolution_m)
+        row = ((a[1] - self.origin_y_m) + (b[1] - a[1]) * t) * (1.0 / self.resolution_m)
         h, w = self.shape
-        if (row < 0).any() or (row >= h).any() or (col < 0).any() or (col >= w).any():
+        if min(col[0], col[-1], row[0], row[-1]) < 0 or max(col[0], col[-1]) >= w or max(row[0], row[-1]) >= h:
             return False
-        return bool(self.traversable[row, col].all())
+        return bool(self.traversable[row.astype(np.intp), col.astype(np.intp)].all())
 
 
 def build_planning_grid(
@@ -193,15 +194,19 @@ class FollowerConfig:
 
 
 def carrot(path: tuple[Point, ...], pose: Pose2, lookahead_m: float) -> Point:
-    """The path point ``lookahead_m`` beyond the point of the path closest to ``pose``."""
-    pts = np.asarray(path, dtype=np.float64)
-    d = np.hypot(pts[:, 0] - pose.x_m, pts[:, 1] - pose.y_m)
-    i = int(np.argmin(d))
-    seg = np.hypot(np.diff(pts[i:, 0]), np.diff(pts[i:, 1]))
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    j = i + int(np.searchsorted(cum, lookahead_m))
-    j = min(j, len(pts) - 1)
-    return float(pts[j, 0]), float(pts[j, 1])
+    """The path point ``lookahead_m`` of path length beyond the point closest to ``pose``."""
+    best, i = math.inf, 0
+    for k, (x, y) in enumerate(path):
+        d = (x - pose.x_m) ** 2 + (y - pose.y_m) ** 2
+        if d < best:
+            best, i = d, k
+    left = lookahead_m
+    for k in range(i, len(path) - 1):
+        seg = math.dist(path[k], path[k + 1])
+        if seg >= left:
+            return path[k + 1]
+        left -= seg
+    return path[-1]
 
 
 def drive_to(pose: Pose2, target: Point, v_max: float, w_max: float, cfg: FollowerConfig,
