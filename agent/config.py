@@ -55,6 +55,7 @@ class GameConfig:
     planning_resolution_m: float = 0.2
     clearance_margin_m: float = 0.12
     search_spacing_m: float = 3.0
+    min_detection_confidence: float = 0.5
 
 
 @dataclass(frozen=True, slots=True)

@@ -293,7 +293,8 @@ def _fold_detections(
     sighting, own = state.sighting, state.own_sighting_s
     pose = state.pose
     for ds in sets:
-        best = max(ds.detections, key=lambda d: d.confidence, default=None)
+        min_conf = state.ctx.config.game.min_detection_confidence
+        best = max((d for d in ds.detections if d.confidence >= min_conf), key=lambda d: d.confidence, default=None)
         pos: Point | None = None
         cov: tuple[float, float, float, float] | None = None
         if best is not None and best.range_m is not None:
