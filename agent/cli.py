@@ -19,7 +19,7 @@ import threading
 from pathlib import Path
 
 import agent
-from agent.config import Config, ConfigError, load_config
+from agent.config import EVADER_POLICIES, PURSUIT_POLICIES, Config, ConfigError, load_config
 from agent.core.types import Role, RobotId
 from agent.maps.aria import MapFormatError
 
@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-time", type=float, help="time limit in simulated seconds (default 300)")
     g.add_argument("--game", help="game id: the Zenoh key prefix pe/<game>/... (default: per launch)")
     g.add_argument("--speed", type=float, help="simulated seconds per wall second (default 1)")
+    g.add_argument("--policy", choices=PURSUIT_POLICIES, help="pursuit policy (default improved-global-max)")
+    g.add_argument("--evader-policy", choices=EVADER_POLICIES, help="evasion policy (default limit-cycle)")
     g.add_argument("--localization", choices=["truth", "odometry"], default="truth",
                    help="pose source: simulator ground truth or odometry from the start pose")
     g.add_argument("--result-json", type=Path, help="write the game's result as JSON here")
@@ -86,7 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _config_from_args(args: argparse.Namespace) -> Config:
-    game = {"map": args.map, "max_time_s": args.max_time, "game_id": args.game}
+    game = {"map": args.map, "max_time_s": args.max_time, "game_id": args.game, "policy": args.policy,
+            "evader_policy": args.evader_policy}
     sim = {"seed": args.seed, "pursuers": args.pursuers, "speed": args.speed}
     return load_config(args.config, game=game, sim=sim)
 

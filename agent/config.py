@@ -16,6 +16,10 @@ from pathlib import Path
 from typing import Any
 
 
+PURSUIT_POLICIES = ("global-max", "local-max", "improved-global-max", "assigned-global-max")
+EVADER_POLICIES = ("limit-cycle", "static", "random", "smart")
+
+
 class ConfigError(ValueError):
     """The configuration is invalid; the message says which key and why."""
 
@@ -56,6 +60,8 @@ class GameConfig:
     clearance_margin_m: float = 0.12
     search_spacing_m: float = 3.0
     min_detection_confidence: float = 0.5
+    policy: str = "improved-global-max"
+    evader_policy: str = "limit-cycle"
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,6 +129,8 @@ def validate(cfg: Config) -> Config:
         (0 < g.pursuer_speed_mps <= r.max_v_mps, "game.pursuer_speed_mps must be in (0, robot.max_v_mps]"),
         (0 < g.evader_speed_mps <= r.max_v_mps, "game.evader_speed_mps must be in (0, robot.max_v_mps]"),
         (0.01 <= g.period_s <= 1.0, "game.period_s must be in [0.01, 1] s"),
+        (g.policy in PURSUIT_POLICIES, f"game.policy must be one of {', '.join(PURSUIT_POLICIES)}"),
+        (g.evader_policy in EVADER_POLICIES, f"game.evader_policy must be one of {', '.join(EVADER_POLICIES)}"),
         (s.pursuers >= 1, "sim.pursuers must be at least 1"),
         (s.laser_beams >= 2, "sim.laser_beams must be at least 2"),
         (s.speed > 0, "sim.speed must be positive"),

@@ -217,6 +217,7 @@ def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str
     out = ["--sim", "--game", game, "--map", config.game.map, "--seed", str(config.sim.seed),
            "--pursuers", str(config.sim.pursuers), "--max-time", str(config.game.max_time_s),
            "--speed", str(config.sim.speed), "--localization", args.localization,
+           "--policy", config.game.policy, "--evader-policy", config.game.evader_policy,
            "--no-multicast-scouting"]
     if args.config:
         out += ["--config", str(args.config)]
