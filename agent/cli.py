@@ -19,7 +19,15 @@ import threading
 from pathlib import Path
 
 import agent
-from agent.config import EVADER_POLICIES, PURSUIT_POLICIES, Config, ConfigError, load_config
+from agent.config import (
+    EVADER_POLICIES,
+    PURSUIT_POLICIES,
+    SIM_DETECTORS,
+    SIM_LASERS,
+    Config,
+    ConfigError,
+    load_config,
+)
 from agent.core.types import Role, RobotId
 from agent.maps.aria import MapFormatError
 
@@ -65,8 +73,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--localization", choices=["truth", "odometry"], default="truth",
                    help="pose source: simulator ground truth or odometry from the start pose")
     g.add_argument("--result-json", type=Path, help="write the game's result as JSON here")
-    g = p.add_argument_group("hardware (robot mode)")
-    g.add_argument("--base", help="P2OS base port: a device path, socket://host:port (MobileSim) or loop://")
+    g = p.add_argument_group("drivers")
+    g.add_argument("--base", help="robot: the P2OS port (device path, socket://host:8101 for MobileSim); "
+                                  "--sim: 'p2os' drives the robots through the P2OS driver and robot emulators")
+    g.add_argument("--laser", help="robot: 'mobilesim' (laser over the P2OS link) or a SICK LMS port; "
+                                   "--sim: sim (default), mobilesim or sick (the SICK driver and emulator)")
+    g.add_argument("--detector", choices=SIM_DETECTORS,
+                   help="--sim: evader detection from the world's model (oracle, default) or from rendered "
+                        "camera images through the marker detector (camera)")
     g = p.add_argument_group("Zenoh (as in the zenoh examples)")
     g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
     g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
@@ -90,7 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
 def _config_from_args(args: argparse.Namespace) -> Config:
     game = {"map": args.map, "max_time_s": args.max_time, "game_id": args.game, "policy": args.policy,
             "evader_policy": args.evader_policy}
-    sim = {"seed": args.seed, "pursuers": args.pursuers, "speed": args.speed}
+    sim = {"seed": args.seed, "pursuers": args.pursuers, "speed": args.speed, "detector": args.detector}
+    if args.sim:
+        if args.base not in (None, "sim", "p2os"):
+            raise ConfigError("with --sim, --base is 'sim' or 'p2os' (a port URL is for robot mode)")
+        if args.laser not in (None, *SIM_LASERS):
+            raise ConfigError(f"with --sim, --laser is one of {', '.join(SIM_LASERS)}")
+        sim |= {"base": args.base, "laser": args.laser}
     return load_config(args.config, game=game, sim=sim)
 
 
@@ -105,6 +125,8 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error("--world-only and --lockstep need --sim")
     if args.lockstep and (args.world_only or args.role):
         p.error("--lockstep runs the whole game in one process: drop --world-only/--role")
+    if args.lockstep and (args.base not in (None, "sim") or args.laser not in (None, "sim")):
+        p.error("--lockstep uses simulated drivers only; the P2OS and SICK drivers need the multi-process --sim")
     if not args.sim and args.role is None:
         p.error("give --sim for a simulated game, or --role and --id to run one robot's agent")
     if args.pursuers is not None and args.pursuers < 1:

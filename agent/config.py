@@ -18,6 +18,9 @@ from typing import Any
 
 PURSUIT_POLICIES = ("global-max", "local-max", "improved-global-max", "assigned-global-max")
 EVADER_POLICIES = ("limit-cycle", "static", "random", "smart")
+SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on an emulated robot
+SIM_LASERS = ("sim", "mobilesim", "sick")  # simulated, MobileSim's laser over P2OS, emulated SICK LMS
+SIM_DETECTORS = ("oracle", "camera")  # the world's detector model, or rendered images + marker detection
 
 
 class ConfigError(ValueError):
@@ -84,6 +87,10 @@ class SimConfig:
     map_resolution_m: float = 0.05
     watchdog_s: float = 2.0
     speed: float = 1.0
+    base: str = "sim"
+    laser: str = "sim"
+    detector: str = "oracle"
+    distractors: int = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,6 +141,10 @@ def validate(cfg: Config) -> Config:
         (s.pursuers >= 1, "sim.pursuers must be at least 1"),
         (s.laser_beams >= 2, "sim.laser_beams must be at least 2"),
         (s.speed > 0, "sim.speed must be positive"),
+        (s.base in SIM_BASES, f"sim.base must be one of {', '.join(SIM_BASES)}"),
+        (s.laser in SIM_LASERS, f"sim.laser must be one of {', '.join(SIM_LASERS)}"),
+        (s.detector in SIM_DETECTORS, f"sim.detector must be one of {', '.join(SIM_DETECTORS)}"),
+        (not (s.laser == "mobilesim" and s.base != "p2os"), "sim.laser = mobilesim needs sim.base = p2os"),
         (g.game_id.replace("-", "").replace("_", "").isalnum(), "game.game_id must be alphanumeric (- and _ allowed)"),
     ]
     for ok, msg in checks:

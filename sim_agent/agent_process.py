@@ -18,6 +18,9 @@ from agent.config import Config
 from agent.coordination import keys
 from agent.core.step import build_context, initial_state
 from agent.core.types import Role, RobotId
+from agent.drivers.base import BaseDriver, LaserDriver
+from agent.drivers.p2os import MobileSimLaser, P2osBase
+from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.maps.loader import load_map
 from agent.runtime import AgentRunner, Visualizer
 from agent.transport.zenoh_bus import ZenohBus
@@ -86,8 +89,10 @@ def run_sim_agent(
             if runner is None:
                 ctx = build_context(me, config, grid, f.start, localization, config.sim.seed)
                 camera = SimCamera(io) if me.role is Role.PURSUER else None
-                runner = AgentRunner(initial_state(ctx), SimBase(io), SimLaser(io), camera, bus, viz)
-                log.info("%s: first frame at t=%.1f s, playing", me, f.time_s)
+                base, laser = _drivers(config, f.ports, io, truth=localization == "truth")
+                runner = AgentRunner(initial_state(ctx), base, laser, camera, bus, viz)
+                log.info("%s: first frame at t=%.1f s, playing (%s, %s)", me, f.time_s,
+                         type(base).__name__, type(laser).__name__)
             io.odometry.append(f.odometry)
             if f.scan is not None:
                 io.scans.append(f.scan)
@@ -101,9 +106,26 @@ def run_sim_agent(
         return 0
     finally:
         if runner is not None:
-            runner.base.stop()
-            if runner.step_times_s:
-                log.info("%s: %d ticks, bus invalid=%d", me, len(runner.step_times_s), bus.invalid)
+            log.info("%s: %d ticks, bus invalid=%d", me, len(runner.step_times_s), bus.invalid)
+            runner.close()
+        else:
+            bus.close()
         sub.undeclare()
-        bus.close()
+
+
+def _drivers(
+    config: Config, ports: dict[str, str], io: RobotIO, truth: bool
+) -> tuple[BaseDriver, LaserDriver]:
+    """The simulated drivers, or the real P2OS / SICK drivers on the world's emulators."""
+    base: BaseDriver = SimBase(io)
+    laser: LaserDriver = SimLaser(io)
+    if "base" in ports:
+        p2os = P2osBase.open(ports["base"], sim_truth=truth, max_v_mps=config.robot.max_v_mps,
+                             max_w_radps=config.robot.max_w_radps)
+        base = p2os
+        if ports.get("laser") == "mobilesim":
+            laser = MobileSimLaser(p2os.connection)
+    if ports.get("laser", "").startswith("socket://"):
+        laser = SickLmsDriver(SickLmsConfig(port=ports["laser"], resolution_deg=1.0))
+    return base, laser
 

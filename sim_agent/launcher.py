@@ -218,6 +218,7 @@ def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str
            "--pursuers", str(config.sim.pursuers), "--max-time", str(config.game.max_time_s),
            "--speed", str(config.sim.speed), "--localization", args.localization,
            "--policy", config.game.policy, "--evader-policy", config.game.evader_policy,
+           "--base", config.sim.base, "--laser", config.sim.laser, "--detector", config.sim.detector,
            "--no-multicast-scouting"]
     if args.config:
         out += ["--config", str(args.config)]

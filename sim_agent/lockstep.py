@@ -94,7 +94,9 @@ class LockstepGame:
             if laser:
                 io.scans.append(w.scan(rid))
             if camera and rid.role is Role.PURSUER:
-                io.detections.append(w.detections(rid))
+                ds = w.detections(rid)
+                if ds is not None:
+                    io.detections.append(ds)
         timeout = self.referee.check_time()
         if timeout is not None:
             self.hub.post(timeout.sender, timeout)

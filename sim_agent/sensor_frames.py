@@ -1,14 +1,16 @@
 """The simulation-only wire format between the world process and a robot's simulated drivers.
 
 World -> robot, every 100 ms: a msgpack map with odometry (and ground truth), the robot's
-start pose, and a laser scan and camera detections on the cycles they are produced.
+start pose, a laser scan and camera detections on the cycles they are produced, and the URLs
+of the hardware emulators serving this robot (``ports``: ``base``, ``laser``) when the game
+runs the real drivers.
 Robot -> world: velocity commands and camera pan. Versioned and validated like team messages.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
@@ -32,6 +34,7 @@ class SensorFrame:
     odometry: Odometry
     scan: LaserScan | None
     detections: DetectionSet | None
+    ports: dict[str, str] = field(default_factory=dict)
 
 
 def _pose(p: Pose2) -> list[float]:
@@ -48,6 +51,7 @@ def encode_frame(f: SensorFrame) -> bytes:
         "truth": _pose(o.truth) if o.truth else None,
         "scan": None,
         "det": None,
+        "ports": f.ports,
     }
     if f.scan is not None:
         s = f.scan
@@ -103,13 +107,14 @@ def decode_frame(payload: bytes) -> SensorFrame:
             )
             det = DetectionSet(float(e["t"]), items, float(e["pan"]), float(e["fov"]), float(e["max"]))
         start = Pose2(*map(float, d["start"]))
+        ports = {str(k): str(v) for k, v in d.get("ports", {}).items()}
     except FrameError:
         raise
     except Exception as exc:  # any shape or type error in an untrusted payload
         raise FrameError(f"malformed sensor frame: {exc}") from exc
     if not all(math.isfinite(q) for q in (odom.pose.x_m, odom.pose.y_m, odom.pose.theta_rad)):
         raise FrameError("non-finite odometry")
-    return SensorFrame(float(d["t"]), start, odom, scan, det)
+    return SensorFrame(float(d["t"]), start, odom, scan, det, ports)
 
 
 def encode_command(v_mps: float | None = None, w_radps: float | None = None, pan_rad: float | None = None) -> bytes:

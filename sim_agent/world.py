@@ -38,6 +38,7 @@ from agent.core.types import (
 )
 from agent.maps.grid import OccupancyGrid
 from agent.maps.regions import clearance_m
+from sim_agent.camera_sensor import RenderedCameras
 
 DT_S = 0.1
 _RELEASE_M = 0.1  # a contact ends once the robots (or robot and wall) are this far apart again
@@ -83,6 +84,7 @@ class World:
         self.time_s = 0.0
         self.steps = 0
         self._clear = clearance_m(grid, unknown_is_obstacle=False)
+        self.clearance = self._clear
         self._occ = grid.occupied()
         self._pad = int(math.ceil(max(sim.laser_max_range_m, sim.camera_range_m) / grid.resolution_m)) + 4
         dilated = binary_dilation(self._occ, structure=np.ones((5, 5), dtype=bool))
@@ -98,6 +100,9 @@ class World:
         self.min_pursuer_separation_m = self._pursuer_separation()
         self.robot_robot_collisions = 0
         self.scan_cache: dict[RobotId, LaserScan] = {}
+        self.cameras: RenderedCameras | None = None
+        if sim.detector == "camera":
+            self.cameras = RenderedCameras(self, sim.seed, sim.camera_period_s, sim.distractors)
         self._touching_pairs: set[tuple[RobotId, RobotId]] = set()
 
     # ------------------------------------------------------------ commands and physics
@@ -331,10 +336,16 @@ class World:
     def set_camera_pan(self, rid: RobotId, pan_rad: float) -> None:
         self.robots[rid].camera_pan_rad = max(-math.pi, min(math.pi, float(pan_rad)))
 
-    def detections(self, rid: RobotId) -> DetectionSet:
-        """What robot ``rid``'s camera reports about the evader(s) this frame."""
+    def detections(self, rid: RobotId) -> DetectionSet | None:
+        """What robot ``rid``'s camera reports about the evader(s) this frame (None: no frame).
+
+        ``detector = oracle``: a field-of-view, range and line-of-sight model with Gaussian
+        bearing/range noise; ``camera``: rendered images through the real marker detector.
+        """
         s = self.sim
         r = self.robots[rid]
+        if self.cameras is not None:
+            return self.cameras.detections(rid, r.camera_pan_rad)
         found: list[Detection] = []
         for o in self.robots.values():
             if o.rid.role is not Role.EVADER or o.rid == rid:

@@ -29,7 +29,10 @@ from agent.transport.zenoh_bus import wait_for_tokens
 from sim_agent import scenario
 from sim_agent.referee import GameResult, Referee
 from sim_agent.sensor_frames import FrameError, SensorFrame, decode_command, encode_frame
+from sim_agent.p2os_emulator import P2osEmulator
+from sim_agent.sick_emulator import SickLmsEmulator
 from sim_agent.world import DT_S, World
+from sim_agent.world_port import WorldRobotPort
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +51,10 @@ class WorldServer:
         self.world = World(grid, [(r, self.starts[r]) for r in robots], config.sim, config.robot, rng)
         self.referee = Referee(config, self.world, config.game.map)
         self.world_viz = world_viz
+        self._world_lock = threading.Lock()
+        self._emulators: list[P2osEmulator | SickLmsEmulator] = []
+        self.ports: dict[RobotId, dict[str, str]] = {r: {} for r in robots}
+        self._start_emulators()
         self._lock = threading.Lock()
         self._commands: deque[tuple[RobotId, bytes]] = deque(maxlen=4096)
         self._msgs: deque[bytes] = deque(maxlen=4096)
@@ -66,6 +73,27 @@ class WorldServer:
             session.declare_subscriber(keys.events(self.game), self._on_msg),
             session.liveliness().declare_subscriber(keys.alive_all(self.game), self._on_alive),
         ]
+
+    def _start_emulators(self) -> None:
+        """Serve each robot's base over P2OS and/or its laser as a SICK LMS, on loopback."""
+        sim = self.config.sim
+        for rid in self.world.robots:
+            port = WorldRobotPort(self.world, rid, self._world_lock)
+            if sim.base == "p2os":
+                # the emulator runs on wall time: its SIP cycle and watchdog follow the sim speed
+                emu = P2osEmulator(port, transport="tcp", max_v_mps=self.config.robot.max_v_mps,
+                                   max_w_radps=self.config.robot.max_w_radps,
+                                   sip_period_s=DT_S / sim.speed, watchdog_s=sim.watchdog_s / sim.speed)
+                emu.start()
+                self._emulators.append(emu)
+                self.ports[rid]["base"] = emu.url
+                if sim.laser == "mobilesim":
+                    self.ports[rid]["laser"] = "mobilesim"
+            if sim.laser == "sick":
+                lms = SickLmsEmulator(port, baud=9600, speedup=sim.speed)
+                lms.start_tcp()
+                self._emulators.append(lms)
+                self.ports[rid]["laser"] = lms.url
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         rid = keys.robot_from_key(str(sample.key_expr))
@@ -103,10 +131,12 @@ class WorldServer:
             except FrameError:
                 self.invalid += 1
                 continue
-            if vel is not None:
-                self.world.command(rid, *vel)
-            if pan is not None:
-                self.world.set_camera_pan(rid, pan)
+            with self._world_lock:
+                # robots on the P2OS emulator take their velocity from it, not from here
+                if vel is not None and "base" not in self.ports[rid]:
+                    self.world.command(rid, *vel)
+                if pan is not None:
+                    self.world.set_camera_pan(rid, pan)
         decoded = []
         for payload in msgs:
             try:
@@ -117,22 +147,28 @@ class WorldServer:
         for rid in lost:
             if rid in self.world.robots and self.world.robots[rid].active:
                 log.warning("%s left the game (liveliness token gone)", rid)
-                self.world.deactivate(rid)
+                with self._world_lock:
+                    self.world.deactivate(rid)
 
     def _publish_frames(self) -> None:
         w = self.world
         laser, camera = w.laser_due(), w.camera_due()
-        for rid, pub in self._pubs.items():
-            if not w.robots[rid].active:
-                continue
-            frame = SensorFrame(
-                w.time_s,
-                self.starts[rid],
-                w.odometry(rid),
-                w.scan(rid) if laser else None,
-                w.detections(rid) if camera and rid.role is Role.PURSUER else None,
-            )
-            pub.put(encode_frame(frame))
+        frames = []
+        with self._world_lock:
+            for rid in self._pubs:
+                if not w.robots[rid].active:
+                    continue
+                scan = w.scan(rid) if laser else None  # also feeds the laser emulators
+                frames.append((rid, SensorFrame(
+                    w.time_s,
+                    self.starts[rid],
+                    w.odometry(rid),
+                    scan if self.config.sim.laser == "sim" else None,
+                    w.detections(rid) if camera and rid.role is Role.PURSUER else None,
+                    self.ports[rid],
+                )))
+        for rid, frame in frames:
+            self._pubs[rid].put(encode_frame(frame))
 
     def status(self, result: GameResult | None = None) -> dict[str, Any]:
         w = self.world
@@ -163,7 +199,8 @@ class WorldServer:
                 linger += 1
                 if linger > 3:  # the robots heard it and stopped where they were
                     break
-            self.world.step()
+            with self._world_lock:
+                self.world.step()
             timeout = self.referee.check_time()
             if timeout is not None:
                 self._events.put(wire.encode(timeout, self.game))
@@ -178,6 +215,11 @@ class WorldServer:
         return result
 
     def close(self) -> None:
+        for emu in self._emulators:
+            try:
+                emu.stop()
+            except Exception:
+                log.debug("emulator stop failed", exc_info=True)
         for s in self._subs:
             try:
                 s.undeclare()
