@@ -28,7 +28,7 @@ from agent.config import (
     ConfigError,
     load_config,
 )
-from agent.core.types import Role, RobotId
+from agent.core.types import RobotId, Role
 from agent.maps.aria import MapFormatError
 
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
@@ -55,11 +55,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     g = p.add_argument_group("what to run")
     g.add_argument("--sim", action="store_true", help="play against the simulator instead of hardware")
-    g.add_argument("--role", choices=[Role.PURSUER.value, Role.EVADER.value], help="run one agent with this role")
+    g.add_argument(
+        "--role", choices=[Role.PURSUER.value, Role.EVADER.value], help="run one agent with this role"
+    )
     g.add_argument("--id", type=int, help="the robot's id within its role (pursuers 1..N, evader 0)")
     g.add_argument("--world-only", action="store_true", help="with --sim: run only the simulated world")
-    g.add_argument("--lockstep", action="store_true",
-                   help="with --sim: world and agents in one process, no Zenoh, as fast as possible")
+    g.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="with --sim: world and agents in one process, no Zenoh, as fast as possible",
+    )
     g = p.add_argument_group("game")
     g.add_argument("--config", type=Path, help="TOML config file ([game], [robot], [sim], [zenoh])")
     g.add_argument("--map", help="built-in map name (corridor) or an ARIA .map / ROS .yaml file")
@@ -70,31 +75,71 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--speed", type=float, help="simulated seconds per wall second (default 1)")
     g.add_argument("--policy", choices=PURSUIT_POLICIES, help="pursuit policy (default improved-global-max)")
     g.add_argument("--evader-policy", choices=EVADER_POLICIES, help="evasion policy (default limit-cycle)")
-    g.add_argument("--localization", choices=["truth", "odometry"], default="truth",
-                   help="pose source: simulator ground truth or odometry from the start pose")
+    g.add_argument(
+        "--localization",
+        choices=["truth", "odometry"],
+        default="truth",
+        help="pose source: simulator ground truth or odometry from the start pose",
+    )
     g.add_argument("--result-json", type=Path, help="write the game's result as JSON here")
     g = p.add_argument_group("drivers")
-    g.add_argument("--base", help="robot: the P2OS port (device path, socket://host:8101 for MobileSim); "
-                                  "--sim: 'p2os' drives the robots through the P2OS driver and robot emulators")
-    g.add_argument("--laser", help="robot: 'mobilesim' (laser over the P2OS link) or a SICK LMS port; "
-                                   "--sim: sim (default), mobilesim or sick (the SICK driver and emulator)")
-    g.add_argument("--detector", choices=SIM_DETECTORS,
-                   help="--sim: evader detection from the world's model (oracle, default) or from rendered "
-                        "camera images through the marker detector (camera)")
+    g.add_argument(
+        "--base",
+        help="robot: the P2OS port (device path, socket://host:8101 for MobileSim); "
+        "--sim: 'p2os' drives the robots through the P2OS driver and robot emulators",
+    )
+    g.add_argument(
+        "--laser",
+        help="robot: 'mobilesim' (laser over the P2OS link) or a SICK LMS port; "
+        "--sim: sim (default), mobilesim or sick (the SICK driver and emulator)",
+    )
+    g.add_argument(
+        "--camera",
+        metavar="DEVICE",
+        help="robot: the PTZ camera's video source (index, /dev/videoN or URL); control on AUX",
+    )
+    g.add_argument(
+        "--detector",
+        choices=SIM_DETECTORS,
+        help="--sim: evader detection from the world's model (oracle, default) or from rendered "
+        "camera images through the marker detector (camera)",
+    )
     g = p.add_argument_group("Zenoh (as in the zenoh examples)")
     g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
-    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/10.0.0.11:7447 (repeatable)")
-    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument(
+        "-e",
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/10.0.0.11:7447 (repeatable)",
+    )
+    g.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
+    )
     g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
-    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
-                   help="any Zenoh config path with a JSON5 value, e.g. transport/link/tx/lease:2000")
+    g.add_argument(
+        "--cfg",
+        action="append",
+        default=[],
+        metavar="KEY:VALUE",
+        help="any Zenoh config path with a JSON5 value, e.g. transport/link/tx/lease:2000",
+    )
     g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file to start from")
     g = p.add_argument_group("Rerun viewer (as in the Rerun examples)")
     g.add_argument("--spawn", action="store_true", help="start a Rerun viewer and stream to it")
-    g.add_argument("--connect-viewer", nargs="?", const="rerun+http://127.0.0.1:9876/proxy", metavar="URL",
-                   help="stream to a running viewer (default URL rerun+http://127.0.0.1:9876/proxy)")
+    g.add_argument(
+        "--connect-viewer",
+        nargs="?",
+        const="rerun+http://127.0.0.1:9876/proxy",
+        metavar="URL",
+        help="stream to a running viewer (default URL rerun+http://127.0.0.1:9876/proxy)",
+    )
     g.add_argument("--save", type=Path, metavar="FILE.rrd", help="save the recording to a file")
     g.add_argument("--serve", action="store_true", help="serve the recording for viewers to connect to")
     g.add_argument("--headless", action="store_true", help="no viewer (the default)")
@@ -102,8 +147,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _config_from_args(args: argparse.Namespace) -> Config:
-    game = {"map": args.map, "max_time_s": args.max_time, "game_id": args.game, "policy": args.policy,
-            "evader_policy": args.evader_policy}
+    game = {
+        "map": args.map,
+        "max_time_s": args.max_time,
+        "game_id": args.game,
+        "policy": args.policy,
+        "evader_policy": args.evader_policy,
+    }
     sim = {"seed": args.seed, "pursuers": args.pursuers, "speed": args.speed, "detector": args.detector}
     if args.sim:
         if args.base not in (None, "sim", "p2os"):
@@ -126,7 +176,11 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if args.lockstep and (args.world_only or args.role):
         p.error("--lockstep runs the whole game in one process: drop --world-only/--role")
     if args.lockstep and (args.base not in (None, "sim") or args.laser not in (None, "sim")):
-        p.error("--lockstep uses simulated drivers only; the P2OS and SICK drivers need the multi-process --sim")
+        p.error(
+            "--lockstep uses simulated drivers only; the P2OS and SICK drivers need the multi-process --sim"
+        )
+    if args.sim and args.camera is not None:
+        p.error("--camera is for robot mode; with --sim use --detector camera")
     if not args.sim and args.role is None:
         p.error("give --sim for a simulated game, or --role and --id to run one robot's agent")
     if args.pursuers is not None and args.pursuers < 1:

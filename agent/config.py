@@ -15,7 +15,6 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-
 PURSUIT_POLICIES = ("global-max", "local-max", "improved-global-max", "assigned-global-max")
 EVADER_POLICIES = ("limit-cycle", "static", "random", "smart")
 SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on an emulated robot
@@ -120,9 +119,7 @@ def _build(cls: type, table: dict[str, Any], where: str) -> Any:
         else:
             ok = isinstance(value, type(default)) and not isinstance(value, bool)
         if not ok:
-            raise ConfigError(
-                f"{where}.{key}: expected {type(default).__name__}, got {value!r}"
-            )
+            raise ConfigError(f"{where}.{key}: expected {type(default).__name__}, got {value!r}")
         kwargs[key] = float(value) if isinstance(default, float) else value
     return cls(**kwargs)
 
@@ -137,7 +134,10 @@ def validate(cfg: Config) -> Config:
         (0 < g.evader_speed_mps <= r.max_v_mps, "game.evader_speed_mps must be in (0, robot.max_v_mps]"),
         (0.01 <= g.period_s <= 1.0, "game.period_s must be in [0.01, 1] s"),
         (g.policy in PURSUIT_POLICIES, f"game.policy must be one of {', '.join(PURSUIT_POLICIES)}"),
-        (g.evader_policy in EVADER_POLICIES, f"game.evader_policy must be one of {', '.join(EVADER_POLICIES)}"),
+        (
+            g.evader_policy in EVADER_POLICIES,
+            f"game.evader_policy must be one of {', '.join(EVADER_POLICIES)}",
+        ),
         (s.pursuers >= 1, "sim.pursuers must be at least 1"),
         (s.laser_beams >= 2, "sim.laser_beams must be at least 2"),
         (s.speed > 0, "sim.speed must be positive"),
@@ -145,7 +145,10 @@ def validate(cfg: Config) -> Config:
         (s.laser in SIM_LASERS, f"sim.laser must be one of {', '.join(SIM_LASERS)}"),
         (s.detector in SIM_DETECTORS, f"sim.detector must be one of {', '.join(SIM_DETECTORS)}"),
         (not (s.laser == "mobilesim" and s.base != "p2os"), "sim.laser = mobilesim needs sim.base = p2os"),
-        (g.game_id.replace("-", "").replace("_", "").isalnum(), "game.game_id must be alphanumeric (- and _ allowed)"),
+        (
+            g.game_id.replace("-", "").replace("_", "").isalnum(),
+            "game.game_id must be alphanumeric (- and _ allowed)",
+        ),
     ]
     for ok, msg in checks:
         if not ok:

@@ -7,6 +7,7 @@ frame at the frame's simulated time, so a slow host slows the game instead of br
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -17,7 +18,7 @@ import zenoh
 from agent.config import Config
 from agent.coordination import keys
 from agent.core.step import build_context, initial_state
-from agent.core.types import Role, RobotId
+from agent.core.types import RobotId, Role
 from agent.drivers.base import BaseDriver, LaserDriver
 from agent.drivers.p2os import MobileSimLaser, P2osBase
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
@@ -58,10 +59,8 @@ def run_sim_agent(
         try:
             frames.put_nowait(f)
         except queue.Full:  # the runner fell behind: drop the oldest, keep the newest
-            try:
+            with contextlib.suppress(queue.Empty):
                 frames.get_nowait()
-            except queue.Empty:
-                pass
             frames.put_nowait(f)
 
     cmd_pub = session.declare_publisher(keys.sim_topic(game, me, "cmd"), express=True)
@@ -91,8 +90,13 @@ def run_sim_agent(
                 camera = SimCamera(io) if me.role is Role.PURSUER else None
                 base, laser = _drivers(config, f.ports, io, truth=localization == "truth")
                 runner = AgentRunner(initial_state(ctx), base, laser, camera, bus, viz)
-                log.info("%s: first frame at t=%.1f s, playing (%s, %s)", me, f.time_s,
-                         type(base).__name__, type(laser).__name__)
+                log.info(
+                    "%s: first frame at t=%.1f s, playing (%s, %s)",
+                    me,
+                    f.time_s,
+                    type(base).__name__,
+                    type(laser).__name__,
+                )
             io.odometry.append(f.odometry)
             if f.scan is not None:
                 io.scans.append(f.scan)
@@ -120,12 +124,15 @@ def _drivers(
     base: BaseDriver = SimBase(io)
     laser: LaserDriver = SimLaser(io)
     if "base" in ports:
-        p2os = P2osBase.open(ports["base"], sim_truth=truth, max_v_mps=config.robot.max_v_mps,
-                             max_w_radps=config.robot.max_w_radps)
+        p2os = P2osBase.open(
+            ports["base"],
+            sim_truth=truth,
+            max_v_mps=config.robot.max_v_mps,
+            max_w_radps=config.robot.max_w_radps,
+        )
         base = p2os
         if ports.get("laser") == "mobilesim":
             laser = MobileSimLaser(p2os.connection)
     if ports.get("laser", "").startswith("socket://"):
         laser = SickLmsDriver(SickLmsConfig(port=ports["laser"], resolution_deg=1.0))
     return base, laser
-

@@ -32,7 +32,8 @@ import sys, time, zenoh
 from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
 from agent.coordination.messages import RobotState
 from agent.core.types import Role, RobotId
-s = zenoh.open(make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True))
+conf = make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True)
+s = zenoh.open(conf)
 bus = ZenohBus(s, "bench", RobotId(Role.PURSUER, 2))
 end = time.monotonic() + float(sys.argv[2])
 while time.monotonic() < end:
@@ -58,17 +59,22 @@ def lockstep_speed(seed: int) -> None:
     r = _game(seed)
     steps = np.asarray(r["steps_s"]) * 1e3
     rtf = float(r["sim_time_s"]) / float(r["wall_s"])  # type: ignore[arg-type]
-    print(f"lock-step default game (seed {seed}): {r['sim_time_s']:.1f} sim s in {r['wall_s']:.2f} wall s "
-          f"-> real-time factor {rtf:.1f}x (target >= 50x)")
-    print(f"agent step time over {len(steps)} ticks: median {np.median(steps):.3f} ms, "
-          f"p99 {np.percentile(steps, 99):.3f} ms, max {steps.max():.2f} ms (target p99 <= 10 ms)")
+    print(
+        f"lock-step default game (seed {seed}): {r['sim_time_s']:.1f} sim s in {r['wall_s']:.2f} wall s "
+        f"-> real-time factor {rtf:.1f}x (target >= 50x)"
+    )
+    print(
+        f"agent step time over {len(steps)} ticks: median {np.median(steps):.3f} ms, "
+        f"p99 {np.percentile(steps, 99):.3f} ms, max {steps.max():.2f} ms (target p99 <= 10 ms)"
+    )
 
 
 def message_latency(n: int) -> None:
-    from agent.coordination.messages import RobotState
-    from agent.core.types import Pose2, Role, RobotId
-    from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
     import zenoh
+
+    from agent.coordination.messages import RobotState
+    from agent.core.types import Pose2, RobotId, Role
+    from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -101,8 +107,10 @@ def message_latency(n: int) -> None:
         child.wait(timeout=10)
         bus.close()
     one_way = np.asarray(rtts) / 2 * 1e3
-    print(f"message latency between two agent processes (state message, loopback, {len(rtts)}/{n} echoed): "
-          f"one-way median {np.median(one_way):.3f} ms, p99 {np.percentile(one_way, 99):.3f} ms")
+    print(
+        f"message latency between two agent processes (state message, loopback, {len(rtts)}/{n} echoed): "
+        f"one-way median {np.median(one_way):.3f} ms, p99 {np.percentile(one_way, 99):.3f} ms"
+    )
 
 
 def agent_memory(max_time_s: float) -> None:
@@ -112,8 +120,18 @@ def agent_memory(max_time_s: float) -> None:
         port = s.getsockname()[1]
     ep = f"tcp/127.0.0.1:{port}"
     cli = [sys.executable, "-m", "agent.cli"]
-    common = ["--sim", "--game", f"mem{os.getpid()}", "--seed", "1", "--speed", "4", "--max-time", str(max_time_s),
-              "--no-multicast-scouting"]
+    common = [
+        "--sim",
+        "--game",
+        f"mem{os.getpid()}",
+        "--seed",
+        "1",
+        "--speed",
+        "4",
+        "--max-time",
+        str(max_time_s),
+        "--no-multicast-scouting",
+    ]
     procs = {"world": subprocess.Popen([*cli, *common, "--world-only", "--listen", ep])}
     for role, n in (("pursuer", 1), ("pursuer", 2), ("evader", 0)):
         procs[f"{role}/{n}"] = subprocess.Popen(
@@ -135,9 +153,11 @@ def agent_memory(max_time_s: float) -> None:
             p.terminate()
         p.wait(timeout=10)
     agents = {k: v for k, v in peak.items() if k != "world"}
-    print("peak RSS of one agent process (no Rerun): "
-          + ", ".join(f"{k} {v / 1024:.0f} MB" for k, v in agents.items())
-          + f"; world {peak['world'] / 1024:.0f} MB (target <= 250 MB per agent)")
+    print(
+        "peak RSS of one agent process (no Rerun): "
+        + ", ".join(f"{k} {v / 1024:.0f} MB" for k, v in agents.items())
+        + f"; world {peak['world'] / 1024:.0f} MB (target <= 250 MB per agent)"
+    )
 
 
 def capture_stats(seeds: int, workers: int) -> None:
@@ -153,23 +173,33 @@ def capture_stats(seeds: int, workers: int) -> None:
     rr = sum(int(r["robot_robot_collisions"]) for r in results)  # type: ignore[call-overload]
     rw = sum(int(r["robot_wall_collisions"]) for r in results)  # type: ignore[call-overload]
     sep = min(float(r["min_pursuer_separation_m"]) for r in results)  # type: ignore[arg-type]
-    print(f"default game over {seeds} seeds (0..{seeds - 1}): capture rate {len(caught)}/{seeds} "
-          f"= {len(caught) / seeds:.0%} within 300 s; capture time median "
-          f"{statistics.median(times) if times else float('nan'):.1f} s, mean "
-          f"{statistics.mean(times) if times else float('nan'):.1f} s; robot-robot collisions {rr}, "
-          f"robot-wall stalls {rw}, closest pursuers {sep:.2f} m ({time.perf_counter() - t0:.0f} s wall)")
+    print(
+        f"default game over {seeds} seeds (0..{seeds - 1}): capture rate {len(caught)}/{seeds} "
+        f"= {len(caught) / seeds:.0%} within 300 s; capture time median "
+        f"{statistics.median(times) if times else float('nan'):.1f} s, mean "
+        f"{statistics.mean(times) if times else float('nan'):.1f} s; robot-robot collisions {rr}, "
+        f"robot-wall stalls {rw}, closest pursuers {sep:.2f} m ({time.perf_counter() - t0:.0f} s wall)"
+    )
     if caught:
         print("  capture times: " + ", ".join(f"{t:.0f}" for t in times))
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sim_agent.bench", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m sim_agent.bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--seeds", type=int, default=20, help="games for the capture statistics (default 20)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="parallel lock-step games")
     p.add_argument("--messages", type=int, default=500, help="round trips for the latency figure")
-    p.add_argument("--skip", action="append", default=[], choices=["speed", "latency", "memory", "capture"],
-                   help="leave out one part (repeatable)")
+    p.add_argument(
+        "--skip",
+        action="append",
+        default=[],
+        choices=["speed", "latency", "memory", "capture"],
+        help="leave out one part (repeatable)",
+    )
     args = p.parse_args(argv)
     if "speed" not in args.skip:
         lockstep_speed(1)

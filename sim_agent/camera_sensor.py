@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agent.core.types import DetectionSet, Role, RobotId
+from agent.core.types import DetectionSet, RobotId, Role
 from sim_agent.camera_render import Distractor, MarkerPanel, RenderedRobot
 from sim_agent.sim_camera import SimCamera, SimCameraConfig, WorldView
 
@@ -23,8 +23,9 @@ if TYPE_CHECKING:
 POSTER_COLOURS = ((0, 170, 250), (0, 200, 235), (30, 140, 255))  # BGR: orange to yellow
 
 
-def place_distractors(clearance_m: np.ndarray, grid_origin: tuple[float, float], res: float,
-                      n: int, rng: np.random.Generator) -> list[Distractor]:
+def place_distractors(
+    clearance_m: np.ndarray, grid_origin: tuple[float, float], res: float, n: int, rng: np.random.Generator
+) -> list[Distractor]:
     """``n`` posters at free cells 15-30 cm from a wall (seeded), 0.3-0.6 m above the floor."""
     rows, cols = np.nonzero((clearance_m > 0.15) & (clearance_m < 0.3))
     if n <= 0 or len(rows) == 0:
@@ -35,8 +36,16 @@ def place_distractors(clearance_m: np.ndarray, grid_origin: tuple[float, float],
         x = grid_origin[0] + (cols[k] + 0.5) * res
         y = grid_origin[1] + (rows[k] + 0.5) * res
         colour = POSTER_COLOURS[int(rng.integers(len(POSTER_COLOURS)))]
-        out.append(Distractor(float(x), float(y), float(rng.uniform(0.15, 0.35)), float(rng.uniform(0.15, 0.3)),
-                              float(rng.uniform(0.25, 0.6)), colour))
+        out.append(
+            Distractor(
+                float(x),
+                float(y),
+                float(rng.uniform(0.15, 0.35)),
+                float(rng.uniform(0.15, 0.3)),
+                float(rng.uniform(0.25, 0.6)),
+                colour,
+            )
+        )
     return out
 
 
@@ -47,8 +56,9 @@ class RenderedCameras:
         self.world = world
         rng = np.random.default_rng([seed, 7])
         g = world.grid
-        self.distractors = place_distractors(world.clearance, (g.origin_x_m, g.origin_y_m), g.resolution_m,
-                                             n_distractors, rng)
+        self.distractors = place_distractors(
+            world.clearance, (g.origin_x_m, g.origin_y_m), g.resolution_m, n_distractors, rng
+        )
         # the world decides when a frame is due; the camera must not skip one on rounding
         cfg = SimCameraConfig(frame_period_s=0.5 * frame_period_s)
         self.cameras = {

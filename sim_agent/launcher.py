@@ -56,7 +56,8 @@ def summary(result: GameResult) -> str:
             if result.captured
             else f"not captured: {result.reason} at t={result.sim_time_s:.1f} s"
         ),
-        f"collisions: robot-wall {result.robot_wall_collisions}, robot-robot {result.robot_robot_collisions}; "
+        f"collisions: robot-wall {result.robot_wall_collisions}, "
+        f"robot-robot {result.robot_robot_collisions}; "
         f"closest pursuers {result.min_pursuer_separation_m} m",
         "path length: " + ", ".join(f"{k} {v:.1f} m" for k, v in sorted(result.path_length_m.items())),
     ]
@@ -118,9 +119,14 @@ def run_lockstep(config: Config, args: argparse.Namespace) -> int:
     printer = _Printer()
 
     def progress(p: Progress) -> None:
-        printer.show(p.sim_time_s, _progress_line(
-            p.sim_time_s, {str(k): v for k, v in p.phases.items()}, {str(k): v for k, v in p.distances_m.items()}
-        ))
+        printer.show(
+            p.sim_time_s,
+            _progress_line(
+                p.sim_time_s,
+                {str(k): v for k, v in p.phases.items()},
+                {str(k): v for k, v in p.distances_m.items()},
+            ),
+        )
 
     t0 = time.perf_counter()
     result = game.run(progress)
@@ -180,7 +186,10 @@ def run_world(config: Config, args: argparse.Namespace) -> int:
     try:
         missing = server.wait_for_robots(STARTUP_TIMEOUT_S)
         if missing:
-            print(f"pe-agent: error: robots never came up: {', '.join(map(str, sorted(missing)))}", file=sys.stderr)
+            print(
+                f"pe-agent: error: robots never came up: {', '.join(map(str, sorted(missing)))}",
+                file=sys.stderr,
+            )
             return EXIT_ERROR
         result = server.run(stop)
     finally:
@@ -214,12 +223,34 @@ def _free_port() -> int:
 
 def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str]:
     """Flags every child shares: the game, the world, the viewer sink."""
-    out = ["--sim", "--game", game, "--map", config.game.map, "--seed", str(config.sim.seed),
-           "--pursuers", str(config.sim.pursuers), "--max-time", str(config.game.max_time_s),
-           "--speed", str(config.sim.speed), "--localization", args.localization,
-           "--policy", config.game.policy, "--evader-policy", config.game.evader_policy,
-           "--base", config.sim.base, "--laser", config.sim.laser, "--detector", config.sim.detector,
-           "--no-multicast-scouting"]
+    out = [
+        "--sim",
+        "--game",
+        game,
+        "--map",
+        config.game.map,
+        "--seed",
+        str(config.sim.seed),
+        "--pursuers",
+        str(config.sim.pursuers),
+        "--max-time",
+        str(config.game.max_time_s),
+        "--speed",
+        str(config.sim.speed),
+        "--localization",
+        args.localization,
+        "--policy",
+        config.game.policy,
+        "--evader-policy",
+        config.game.evader_policy,
+        "--base",
+        config.sim.base,
+        "--laser",
+        config.sim.laser,
+        "--detector",
+        config.sim.detector,
+        "--no-multicast-scouting",
+    ]
     if args.config:
         out += ["--config", str(args.config)]
     for c in args.cfg:
@@ -241,7 +272,11 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
     if args.spawn or args.serve or args.connect_viewer:
         # one viewer for everyone: the launcher spawns or serves, the children stream to it
         opened = open_recording(game, _sink(args))
-        url = opened[1] if opened and opened[1] else (args.connect_viewer or "rerun+http://127.0.0.1:9876/proxy")
+        url = (
+            opened[1]
+            if opened and opened[1]
+            else (args.connect_viewer or "rerun+http://127.0.0.1:9876/proxy")
+        )
         if opened and opened[1]:
             print(f"Rerun: serving at {url}", file=sys.stderr)
         viewer_args = ["--connect-viewer", url]
@@ -249,11 +284,31 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
         viewer_args = ["--save", str(args.save)]
     result_path = args.result_json or Path(os.environ.get("TMPDIR", "/tmp")) / f"pe-agent-{game}.json"
     procs: dict[str, subprocess.Popen[bytes]] = {}
-    world_cmd = [*exe, *common, "--world-only", "--listen", seed_ep, "--result-json", str(result_path), *viewer_args]
+    world_cmd = [
+        *exe,
+        *common,
+        "--world-only",
+        "--listen",
+        seed_ep,
+        "--result-json",
+        str(result_path),
+        *viewer_args,
+    ]
     procs["world"] = subprocess.Popen(world_cmd)
     for rid in scenario.team(config.sim.pursuers):
-        cmd = [*exe, *common, "--role", rid.role.value, "--id", str(rid.number), "--connect", seed_ep,
-               "--listen", "tcp/127.0.0.1:0", *viewer_args]
+        cmd = [
+            *exe,
+            *common,
+            "--role",
+            rid.role.value,
+            "--id",
+            str(rid.number),
+            "--connect",
+            seed_ep,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            *viewer_args,
+        ]
         procs[str(rid)] = subprocess.Popen(cmd)
     print(f"pe-agent: game {game}: world + {len(procs) - 1} agents on {seed_ep}", file=sys.stderr)
     stop = _stop_on_signals()
@@ -305,8 +360,10 @@ def _watch(
         while not got.is_set() and not stop.is_set():
             got.wait(0.5)
             if latest.get("t") is not None:
-                printer.show(float(latest["t"]), _progress_line(float(latest["t"]), latest.get("phases", {}),
-                                                                latest.get("dist", {})))
+                printer.show(
+                    float(latest["t"]),
+                    _progress_line(float(latest["t"]), latest.get("phases", {}), latest.get("dist", {})),
+                )
             world = procs["world"]
             if world.poll() is not None and not got.is_set():
                 got.wait(1.0)
@@ -352,12 +409,13 @@ def _merge_recordings(save: Path) -> None:
         print(f"Rerun parts saved as {', '.join(map(str, parts))} (open them together)", file=sys.stderr)
         return
     with save.open("wb") as out:
-        ok = subprocess.run([str(exe), "rrd", "merge", *map(str, parts)], stdout=out, check=False).returncode == 0
+        ok = (
+            subprocess.run([str(exe), "rrd", "merge", *map(str, parts)], stdout=out, check=False).returncode
+            == 0
+        )
     if ok:
         for p in parts:
             p.unlink()
         print(f"Rerun recording saved to {save}", file=sys.stderr)
     else:
         print(f"could not merge Rerun parts; they are in {save.parent}", file=sys.stderr)
-
-

@@ -15,13 +15,13 @@ import numpy as np
 
 from agent.config import Config
 from agent.core.step import build_context, initial_state
-from agent.core.types import Pose2, Role, RobotId
+from agent.core.types import Pose2, RobotId, Role
 from agent.maps.grid import OccupancyGrid
 from agent.maps.loader import load_map
 from agent.runtime import AgentRunner, Visualizer
 from sim_agent import scenario
 from sim_agent.memory_bus import MemoryHub
-from sim_agent.referee import Referee, GameResult
+from sim_agent.referee import GameResult, Referee
 from sim_agent.sim_drivers import RobotIO, SimBase, SimCamera, SimLaser
 from sim_agent.world import World
 
@@ -111,7 +111,9 @@ class LockstepGame:
         while self.referee.over is None:
             self.cycle()
             if progress is not None and self.world.steps % 10 == 0:
-                progress(Progress(self.world.time_s, dict(self.referee.phases), self.world.evader_distances()))
+                progress(
+                    Progress(self.world.time_s, dict(self.referee.phases), self.world.evader_distances())
+                )
         # one more cycle so every agent hears the announcement and stops where it is
         self.cycle()
         return self.referee.result()

@@ -15,7 +15,7 @@ from typing import Any
 import agent
 from agent.config import Config
 from agent.coordination.messages import GameOver, Message, RobotState
-from agent.core.types import Role, RobotId
+from agent.core.types import RobotId, Role
 from sim_agent.world import World
 
 REFEREE = RobotId(Role.WORLD, 0)

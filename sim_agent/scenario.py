@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from agent.coordination.navigation import PlanningGrid, build_planning_grid
-from agent.core.types import Pose2, Role, RobotId
+from agent.core.types import Pose2, RobotId, Role
 from agent.maps.grid import OccupancyGrid
 
 

@@ -61,7 +61,9 @@ def encode_frame(f: SensorFrame) -> bytes:
             "inc": s.angle_increment_rad,
             "max": s.max_range_m,
             "r": np.asarray(s.ranges_m, dtype="<f4").tobytes(),
-            "f": np.asarray(s.flags if s.flags is not None else np.zeros(len(s.ranges_m)), dtype=np.uint8).tobytes(),
+            "f": np.asarray(
+                s.flags if s.flags is not None else np.zeros(len(s.ranges_m)), dtype=np.uint8
+            ).tobytes(),
         }
     if f.detections is not None:
         ds = f.detections
@@ -71,8 +73,13 @@ def encode_frame(f: SensorFrame) -> bytes:
             "fov": ds.fov_rad,
             "max": ds.max_range_m,
             "items": [
-                [x.bearing_rad, x.range_m if x.range_m is not None else -1.0, x.confidence,
-                 x.sigma_bearing_rad, x.sigma_range_m]
+                [
+                    x.bearing_rad,
+                    x.range_m if x.range_m is not None else -1.0,
+                    x.confidence,
+                    x.sigma_bearing_rad,
+                    x.sigma_range_m,
+                ]
                 for x in ds.detections
             ],
         }
@@ -87,8 +94,15 @@ def decode_frame(payload: bytes) -> SensorFrame:
             raise FrameError(f"frame version {d['v']!r} unsupported")
         x, y, th, v, w, stalled, batt = d["odom"]
         truth = Pose2(*map(float, d["truth"])) if d["truth"] is not None else None
-        odom = Odometry(float(d["t"]), Pose2(float(x), float(y), float(th)), float(v), float(w),
-                        bool(stalled), float(batt), truth)
+        odom = Odometry(
+            float(d["t"]),
+            Pose2(float(x), float(y), float(th)),
+            float(v),
+            float(w),
+            bool(stalled),
+            float(batt),
+            truth,
+        )
         scan = None
         if d["scan"] is not None:
             s = d["scan"]
@@ -97,7 +111,9 @@ def decode_frame(payload: bytes) -> SensorFrame:
             if len(flags) != len(ranges):
                 raise FrameError("scan flags and ranges differ in length")
             flags.flags.writeable = False
-            scan = LaserScan(float(s["t"]), float(s["a0"]), float(s["inc"]), readonly(ranges), float(s["max"]), flags)
+            scan = LaserScan(
+                float(s["t"]), float(s["a0"]), float(s["inc"]), readonly(ranges), float(s["max"]), flags
+            )
         det = None
         if d["det"] is not None:
             e = d["det"]
@@ -117,7 +133,9 @@ def decode_frame(payload: bytes) -> SensorFrame:
     return SensorFrame(float(d["t"]), start, odom, scan, det, ports)
 
 
-def encode_command(v_mps: float | None = None, w_radps: float | None = None, pan_rad: float | None = None) -> bytes:
+def encode_command(
+    v_mps: float | None = None, w_radps: float | None = None, pan_rad: float | None = None
+) -> bytes:
     d: dict[str, Any] = {"v": FRAME_VERSION}
     if v_mps is not None and w_radps is not None:
         d["vel"] = [float(v_mps), float(w_radps)]

@@ -31,8 +31,8 @@ from agent.core.types import (
     LaserScan,
     Odometry,
     Pose2,
-    Role,
     RobotId,
+    Role,
     readonly,
     wrap_angle,
 )
@@ -86,7 +86,7 @@ class World:
         self._clear = clearance_m(grid, unknown_is_obstacle=False)
         self.clearance = self._clear
         self._occ = grid.occupied()
-        self._pad = int(math.ceil(max(sim.laser_max_range_m, sim.camera_range_m) / grid.resolution_m)) + 4
+        self._pad = math.ceil(max(sim.laser_max_range_m, sim.camera_range_m) / grid.resolution_m) + 4
         dilated = binary_dilation(self._occ, structure=np.ones((5, 5), dtype=bool))
         self._occ_flat = np.pad(self._occ, self._pad, constant_values=True).ravel()
         self._dil_flat = np.pad(dilated, self._pad, constant_values=True).ravel()
@@ -173,7 +173,8 @@ class World:
             r.path_length_m += r.pose.distance_to(new)
             r.pose = new
         self._touching_pairs = {
-            (a, b) for a, b in self._touching_pairs
+            (a, b)
+            for a, b in self._touching_pairs
             if self.robots[a].pose.distance_to(self.robots[b].pose)
             < self.robots[a].radius_m + self.robots[b].radius_m + _RELEASE_M
         }

@@ -23,13 +23,13 @@ import zenoh
 from agent.config import Config
 from agent.coordination import keys
 from agent.coordination import messages as wire
-from agent.core.types import Role, RobotId
+from agent.core.types import RobotId, Role
 from agent.maps.loader import load_map
 from agent.transport.zenoh_bus import wait_for_tokens
 from sim_agent import scenario
+from sim_agent.p2os_emulator import P2osEmulator
 from sim_agent.referee import GameResult, Referee
 from sim_agent.sensor_frames import FrameError, SensorFrame, decode_command, encode_frame
-from sim_agent.p2os_emulator import P2osEmulator
 from sim_agent.sick_emulator import SickLmsEmulator
 from sim_agent.world import DT_S, World
 from sim_agent.world_port import WorldRobotPort
@@ -40,14 +40,18 @@ log = logging.getLogger(__name__)
 class WorldServer:
     """Runs one simulated game over an open Zenoh session."""
 
-    def __init__(self, config: Config, session: zenoh.Session, world_viz: Callable[[World], None] | None = None) -> None:
+    def __init__(
+        self, config: Config, session: zenoh.Session, world_viz: Callable[[World], None] | None = None
+    ) -> None:
         self.config = config
         self.session = session
         self.game = config.game.game_id
         grid = load_map(config.game.map, config.sim.map_resolution_m)
         rng = np.random.default_rng(config.sim.seed)
         robots = scenario.team(config.sim.pursuers)
-        self.starts = scenario.start_poses(grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m)
+        self.starts = scenario.start_poses(
+            grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m
+        )
         self.world = World(grid, [(r, self.starts[r]) for r in robots], config.sim, config.robot, rng)
         self.referee = Referee(config, self.world, config.game.map)
         self.world_viz = world_viz
@@ -61,7 +65,8 @@ class WorldServer:
         self._lost: deque[RobotId] = deque(maxlen=64)
         self.invalid = 0
         self._pubs = {
-            r: session.declare_publisher(keys.sim_topic(self.game, r, "sensors"), express=True) for r in robots
+            r: session.declare_publisher(keys.sim_topic(self.game, r, "sensors"), express=True)
+            for r in robots
         }
         self._status = session.declare_publisher(keys.sim_status(self.game))
         self._events = session.declare_publisher(
@@ -81,9 +86,14 @@ class WorldServer:
             port = WorldRobotPort(self.world, rid, self._world_lock)
             if sim.base == "p2os":
                 # the emulator runs on wall time: its SIP cycle and watchdog follow the sim speed
-                emu = P2osEmulator(port, transport="tcp", max_v_mps=self.config.robot.max_v_mps,
-                                   max_w_radps=self.config.robot.max_w_radps,
-                                   sip_period_s=DT_S / sim.speed, watchdog_s=sim.watchdog_s / sim.speed)
+                emu = P2osEmulator(
+                    port,
+                    transport="tcp",
+                    max_v_mps=self.config.robot.max_v_mps,
+                    max_w_radps=self.config.robot.max_w_radps,
+                    sip_period_s=DT_S / sim.speed,
+                    watchdog_s=sim.watchdog_s / sim.speed,
+                )
                 emu.start()
                 self._emulators.append(emu)
                 self.ports[rid]["base"] = emu.url
@@ -159,14 +169,19 @@ class WorldServer:
                 if not w.robots[rid].active:
                     continue
                 scan = w.scan(rid) if laser else None  # also feeds the laser emulators
-                frames.append((rid, SensorFrame(
-                    w.time_s,
-                    self.starts[rid],
-                    w.odometry(rid),
-                    scan if self.config.sim.laser == "sim" else None,
-                    w.detections(rid) if camera and rid.role is Role.PURSUER else None,
-                    self.ports[rid],
-                )))
+                frames.append(
+                    (
+                        rid,
+                        SensorFrame(
+                            w.time_s,
+                            self.starts[rid],
+                            w.odometry(rid),
+                            scan if self.config.sim.laser == "sim" else None,
+                            w.detections(rid) if camera and rid.role is Role.PURSUER else None,
+                            self.ports[rid],
+                        ),
+                    )
+                )
         for rid, frame in frames:
             self._pubs[rid].put(encode_frame(frame))
 

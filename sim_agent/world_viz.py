@@ -8,7 +8,7 @@ import math
 import numpy as np
 import rerun as rr
 
-from agent.core.types import Role, RobotId
+from agent.core.types import RobotId, Role
 from sim_agent.world import World
 
 COLORS = {Role.PURSUER: (40, 110, 240), Role.EVADER: (235, 60, 40)}
@@ -41,7 +41,9 @@ class WorldViz:
             "world/truth/headings",
             rr.Arrows2D(
                 origins=[(r.pose.x_m, r.pose.y_m) for r in robots],
-                vectors=[(0.4 * math.cos(r.pose.theta_rad), 0.4 * math.sin(r.pose.theta_rad)) for r in robots],
+                vectors=[
+                    (0.4 * math.cos(r.pose.theta_rad), 0.4 * math.sin(r.pose.theta_rad)) for r in robots
+                ],
                 colors=[COLORS[r.rid.role] for r in robots],
             ),
         )
@@ -49,8 +51,10 @@ class WorldViz:
             for r in robots:
                 trail = self.trails.setdefault(r.rid, [])
                 trail.append((r.pose.x_m, r.pose.y_m))
-                rec.log(f"world/truth/trails/{r.rid.role.value}{r.rid.number}",
-                        rr.LineStrips2D([trail], radii=0.02, colors=[COLORS[r.rid.role]]))
+                rec.log(
+                    f"world/truth/trails/{r.rid.role.value}{r.rid.number}",
+                    rr.LineStrips2D([trail], radii=0.02, colors=[COLORS[r.rid.role]]),
+                )
             rec.log("health/robot_robot_collisions", rr.Scalars(world.robot_robot_collisions))
             rec.log("health/wall_collisions", rr.Scalars(sum(r.wall_collisions for r in robots)))
         if world.steps % SCAN_EVERY_STEPS == 0:
@@ -60,6 +64,10 @@ class WorldViz:
                     continue
                 b = r.pose.theta_rad + scan.bearings_rad
                 ok = scan.ranges_m < scan.max_range_m
-                pts = np.stack([r.pose.x_m + scan.ranges_m * np.cos(b), r.pose.y_m + scan.ranges_m * np.sin(b)], 1)
-                rec.log(f"world/truth/scans/{r.rid.role.value}{r.rid.number}",
-                        rr.Points2D(pts[ok], radii=0.025, colors=[COLORS[r.rid.role]]))
+                pts = np.stack(
+                    [r.pose.x_m + scan.ranges_m * np.cos(b), r.pose.y_m + scan.ranges_m * np.sin(b)], 1
+                )
+                rec.log(
+                    f"world/truth/scans/{r.rid.role.value}{r.rid.number}",
+                    rr.Points2D(pts[ok], radii=0.025, colors=[COLORS[r.rid.role]]),
+                )

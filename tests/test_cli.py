@@ -17,8 +17,18 @@ def test_help_explains_the_modes(capsys: pytest.CaptureFixture[str]) -> None:
         main(["--help"])
     assert e.value.code == 0
     text = capsys.readouterr().out
-    for flag in ("--sim", "--lockstep", "--world-only", "--connect", "--no-multicast-scouting", "--spawn",
-                 "--save", "--result-json", "--map", "--pursuers"):
+    for flag in (
+        "--sim",
+        "--lockstep",
+        "--world-only",
+        "--connect",
+        "--no-multicast-scouting",
+        "--spawn",
+        "--save",
+        "--result-json",
+        "--map",
+        "--pursuers",
+    ):
         assert flag in text
 
 
@@ -46,7 +56,7 @@ def test_config_file_errors_name_the_key(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="capture_radius"):
         load_config(p)
     p.write_text("[sim]\npursuers = 'two'\n")
-    with pytest.raises(ConfigError, match="sim.pursuers"):
+    with pytest.raises(ConfigError, match=r"sim\.pursuers"):
         load_config(p)
     p.write_text("[game]\ncapture_radius_m = 1.2\n[zenoh]\n'scouting/multicast/enabled' = false\n")
     cfg = load_config(p, game={"max_time_s": 50.0})
@@ -60,7 +70,18 @@ def test_lockstep_writes_the_result_json(tmp_path: Path) -> None:
     code = main(["--sim", "--lockstep", "--seed", "3", "--max-time", "20", "--result-json", str(out)])
     r = json.loads(out.read_text())
     assert code == (0 if r["captured"] else 1)
-    for key in ("captured", "capture_time_s", "captured_by", "sim_time_s", "robot_wall_collisions",
-                "robot_robot_collisions", "min_pursuer_separation_m", "path_length_m", "seed", "map", "version"):
+    for key in (
+        "captured",
+        "capture_time_s",
+        "captured_by",
+        "sim_time_s",
+        "robot_wall_collisions",
+        "robot_robot_collisions",
+        "min_pursuer_separation_m",
+        "path_length_m",
+        "seed",
+        "map",
+        "version",
+    ):
         assert key in r
     assert r["seed"] == 3 and r["map"] == "corridor"

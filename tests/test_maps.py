@@ -42,7 +42,9 @@ def test_amroffice_size_matches_its_header(shared_dir: Path) -> None:
         ("ros/turtlebot3_world/map.yaml", (384, 384), 0.05, (-10.0, -10.0)),
     ],
 )
-def test_ros_maps_load(shared_dir: Path, rel: str, shape: tuple[int, int], res: float, origin: tuple[float, float]) -> None:
+def test_ros_maps_load(
+    shared_dir: Path, rel: str, shape: tuple[int, int], res: float, origin: tuple[float, float]
+) -> None:
     """ROS maps keep their size, resolution and origin, and have all three cell classes."""
     grid = load_ros_map(shared_dir / "data" / "maps" / rel)
     assert grid.shape == shape and grid.resolution_m == pytest.approx(res)
@@ -55,8 +57,10 @@ def test_ros_rows_are_flipped_bottom_up(tmp_path: Path) -> None:
     img = np.full((4, 6), 254, dtype=np.uint8)
     img[0, 0] = 0
     (tmp_path / "m.pgm").write_bytes(b"P5\n6 4\n255\n" + img.tobytes())
-    (tmp_path / "m.yaml").write_text("image: m.pgm\nresolution: 0.5\norigin: [1.0, 2.0, 0.0]\nnegate: 0\n"
-                                     "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    (tmp_path / "m.yaml").write_text(
+        "image: m.pgm\nresolution: 0.5\norigin: [1.0, 2.0, 0.0]\nnegate: 0\n"
+        "occupied_thresh: 0.65\nfree_thresh: 0.196\n"
+    )
     grid = load_ros_map(tmp_path / "m.yaml")
     assert grid.data[3, 0] == OCCUPIED and grid.data[0, 0] == FREE
     x, y = grid.cell_center(3, 0)

@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from agent.config import RobotConfig, SimConfig
-from agent.core.types import Pose2, Role, RobotId
+from agent.core.types import Pose2, RobotId, Role
 from agent.maps.grid import OCCUPIED
-from tests.test_world_physics import box_room
-
 from sim_agent.world import World
+from tests.test_world_physics import box_room
 
 P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)
 
@@ -20,7 +19,13 @@ P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)
 def test_laser_ranges_match_the_room_geometry() -> None:
     """In a 10 m x 6 m room, beams hit the walls at the analytic distances (±1.5 cm + noise)."""
     grid = box_room()
-    w = World(grid, [(P1, Pose2(5.0, 3.0, 0.0))], SimConfig(laser_noise_m=0.0), RobotConfig(), np.random.default_rng(0))
+    w = World(
+        grid,
+        [(P1, Pose2(5.0, 3.0, 0.0))],
+        SimConfig(laser_noise_m=0.0),
+        RobotConfig(),
+        np.random.default_rng(0),
+    )
     s = w.scan(P1)
     assert len(s.ranges_m) == 181
     assert s.angle_min_rad == pytest.approx(-math.pi / 2)
@@ -40,15 +45,26 @@ def test_laser_noise_is_about_five_millimetres() -> None:
     """Range noise has the configured spread (SICK LMS: ±5 mm)."""
     grid = box_room()
     w = World(grid, [(P1, Pose2(5.0, 3.0, 0.0))], SimConfig(), RobotConfig(), np.random.default_rng(4))
-    clean = World(grid, [(P1, Pose2(5.0, 3.0, 0.0))], SimConfig(laser_noise_m=0.0), RobotConfig(), np.random.default_rng(4))
+    clean = World(
+        grid,
+        [(P1, Pose2(5.0, 3.0, 0.0))],
+        SimConfig(laser_noise_m=0.0),
+        RobotConfig(),
+        np.random.default_rng(4),
+    )
     d = np.concatenate([w.scan(P1).ranges_m - clean.scan(P1).ranges_m for _ in range(20)])
     assert 0.004 < d.std() < 0.006
 
 
 def test_robots_are_visible_to_each_others_laser() -> None:
     """A robot 2 m ahead returns a range of 2 m minus its radius on the centre beam."""
-    w = World(box_room(), [(P1, Pose2(3.0, 3.0, 0.0)), (E0, Pose2(5.0, 3.0, 0.0))],
-              SimConfig(laser_noise_m=0.0), RobotConfig(), np.random.default_rng(0))
+    w = World(
+        box_room(),
+        [(P1, Pose2(3.0, 3.0, 0.0)), (E0, Pose2(5.0, 3.0, 0.0))],
+        SimConfig(laser_noise_m=0.0),
+        RobotConfig(),
+        np.random.default_rng(0),
+    )
     s = w.scan(P1)
     assert s.ranges_m[90] == pytest.approx(2.0 - 0.26, abs=0.01)
     assert s.flags is not None and s.flags[90] == 0
@@ -57,7 +73,13 @@ def test_robots_are_visible_to_each_others_laser() -> None:
 def test_no_return_beams_are_flagged_at_max_range() -> None:
     """Beyond the laser's range a beam reads max range with the no-return flag."""
     grid = box_room(30.0, 6.0)
-    w = World(grid, [(P1, Pose2(2.0, 3.0, 0.0))], SimConfig(laser_noise_m=0.0), RobotConfig(), np.random.default_rng(0))
+    w = World(
+        grid,
+        [(P1, Pose2(2.0, 3.0, 0.0))],
+        SimConfig(laser_noise_m=0.0),
+        RobotConfig(),
+        np.random.default_rng(0),
+    )
     s = w.scan(P1)
     assert s.ranges_m[90] == 8.0 and s.flags is not None and s.flags[90] == 1
 
@@ -68,7 +90,9 @@ def detector_world(evader: Pose2, wall: bool = False) -> World:
         data = grid.data.copy()
         data[:, 100] = OCCUPIED  # a wall at x = 5 m
         grid = type(grid)(data, grid.resolution_m, 0.0, 0.0)
-    return World(grid, [(P1, Pose2(2.0, 3.0, 0.0)), (E0, evader)], SimConfig(), RobotConfig(), np.random.default_rng(0))
+    return World(
+        grid, [(P1, Pose2(2.0, 3.0, 0.0)), (E0, evader)], SimConfig(), RobotConfig(), np.random.default_rng(0)
+    )
 
 
 def test_detector_reports_bearing_and_range_in_view() -> None:

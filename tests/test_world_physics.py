@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent.config import RobotConfig, SimConfig
-from agent.core.types import Pose2, Role, RobotId
+from agent.core.types import Pose2, RobotId, Role
 from agent.maps.grid import FREE, OCCUPIED, OccupancyGrid
 from sim_agent.world import DT_S, World, integrate_unicycle
 
@@ -23,7 +23,9 @@ def box_room(w_m: float = 10.0, h_m: float = 6.0, res: float = 0.05) -> Occupanc
 
 
 def world_with(robots: list[tuple[RobotId, Pose2]], sim: SimConfig | None = None) -> World:
-    return World(box_room(), robots, sim or SimConfig(odometry_error=0.0), RobotConfig(), np.random.default_rng(0))
+    return World(
+        box_room(), robots, sim or SimConfig(odometry_error=0.0), RobotConfig(), np.random.default_rng(0)
+    )
 
 
 def test_unicycle_straight_and_arc() -> None:
@@ -85,14 +87,22 @@ def test_robot_robot_collision_counted_once_per_contact() -> None:
         w.step()
     assert w.robot_robot_collisions == 1
     assert w.robots[P1].pose.distance_to(w.robots[P2].pose) >= 2 * 0.26 - 1e-6
-    assert w.min_pursuer_separation_m == pytest.approx(w.robots[P1].pose.distance_to(w.robots[P2].pose), abs=0.05)
+    assert w.min_pursuer_separation_m == pytest.approx(
+        w.robots[P1].pose.distance_to(w.robots[P2].pose), abs=0.05
+    )
 
 
 def test_odometry_error_is_multiplicative_and_seeded() -> None:
     """Odometry drifts by about the configured fraction of the distance, the same for a seed."""
+
     def run(seed: int) -> tuple[float, float]:
-        w = World(box_room(20.0, 6.0), [(P1, Pose2(1.0, 3.0, 0.0))], SimConfig(odometry_error=0.0075),
-                  RobotConfig(), np.random.default_rng(seed))
+        w = World(
+            box_room(20.0, 6.0),
+            [(P1, Pose2(1.0, 3.0, 0.0))],
+            SimConfig(odometry_error=0.0075),
+            RobotConfig(),
+            np.random.default_rng(seed),
+        )
         for _ in range(200):
             w.command(P1, 0.5, 0.0)
             w.step()

@@ -19,7 +19,7 @@ import zenoh
 from agent.coordination import keys
 from agent.coordination import messages as wire
 from agent.coordination.messages import RobotState
-from agent.core.types import Pose2, Role, RobotId
+from agent.core.types import RobotId, Role
 from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
 
 P1, P2 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2)
@@ -31,7 +31,8 @@ import sys, time, zenoh
 from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
 from agent.coordination.messages import RobotState
 from agent.core.types import Pose2, Role, RobotId
-s = zenoh.open(make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True))
+conf = make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True)
+s = zenoh.open(conf)
 bus = ZenohBus(s, "t1", RobotId(Role.PURSUER, 2))
 for k in range(600):
     bus.publish(RobotState(bus.me, k * 0.1, Pose2(1.0, 2.0, 0.0), 0.0, 0.0, "search"))
@@ -85,7 +86,10 @@ def test_multiprocess_game_ends_in_capture(tmp_path: Path) -> None:
     out = tmp_path / "result.json"
     proc = subprocess.run(
         [*CLI, "--sim", "--seed", "1", "--speed", "4", "--result-json", str(out)],
-        env=ENV, capture_output=True, text=True, timeout=220,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=220,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())
@@ -98,14 +102,32 @@ def test_killing_a_pursuer_mid_game(tmp_path: Path) -> None:
     """Kill pursuer 2 mid-game: pursuer 1 notices through liveliness within 1 s and plays on."""
     game = f"kill{os.getpid()}"
     ep = f"tcp/127.0.0.1:{free_port()}"
-    common = ["--sim", "--game", game, "--seed", "2", "--speed", "4", "--max-time", "150", "--no-multicast-scouting"]
+    common = [
+        "--sim",
+        "--game",
+        game,
+        "--seed",
+        "2",
+        "--speed",
+        "4",
+        "--max-time",
+        "150",
+        "--no-multicast-scouting",
+    ]
     out = tmp_path / "r.json"
-    procs = {"world": subprocess.Popen([*CLI, *common, "--world-only", "--listen", ep, "--result-json", str(out)],
-                                       env=ENV, stderr=subprocess.DEVNULL)}
+    procs = {
+        "world": subprocess.Popen(
+            [*CLI, *common, "--world-only", "--listen", ep, "--result-json", str(out)],
+            env=ENV,
+            stderr=subprocess.DEVNULL,
+        )
+    }
     for role, n in (("pursuer", 1), ("pursuer", 2), ("evader", 0)):
         procs[f"{role}{n}"] = subprocess.Popen(
             [*CLI, *common, "--role", role, "--id", str(n), "--connect", ep, "--listen", "tcp/127.0.0.1:0"],
-            env=ENV, stderr=subprocess.PIPE, text=True,
+            env=ENV,
+            stderr=subprocess.PIPE,
+            text=True,
         )
     noticed: list[float] = []
 
@@ -119,7 +141,9 @@ def test_killing_a_pursuer_mid_game(tmp_path: Path) -> None:
     threading.Thread(target=watch, daemon=True).start()
     statuses: list[dict[str, object]] = []
     session = zenoh.open(make_zenoh_config(connect=[ep], no_multicast_scouting=True))
-    sub = session.declare_subscriber(keys.sim_status(game), lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes())))
+    sub = session.declare_subscriber(
+        keys.sim_status(game), lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes()))
+    )
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not any(float(s["t"]) > 20.0 for s in statuses):  # type: ignore[arg-type]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import Enum, StrEnum
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,7 +27,7 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-class Role(str, Enum):
+class Role(StrEnum):
     """What a robot plays in the game."""
 
     PURSUER = "pursuer"
@@ -74,9 +74,7 @@ class Pose2:
 
     def inverse(self) -> Pose2:
         c, s = math.cos(self.theta_rad), math.sin(self.theta_rad)
-        return Pose2(
-            -c * self.x_m - s * self.y_m, s * self.x_m - c * self.y_m, -self.theta_rad
-        )
+        return Pose2(-c * self.x_m - s * self.y_m, s * self.x_m - c * self.y_m, -self.theta_rad)
 
 
 @dataclass(frozen=True, slots=True)

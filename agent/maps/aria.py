@@ -68,8 +68,8 @@ def load_aria_map(path: str | Path, resolution_m: float = 0.05, margin_m: float 
     xs = np.concatenate([seg_m[:, 0], seg_m[:, 2], pts_m[:, 0]])
     ys = np.concatenate([seg_m[:, 1], seg_m[:, 3], pts_m[:, 1]])
     ox, oy = float(xs.min()) - margin_m, float(ys.min()) - margin_m
-    w = int(math.ceil((float(xs.max()) + margin_m - ox) / resolution_m))
-    h = int(math.ceil((float(ys.max()) + margin_m - oy) / resolution_m))
+    w = math.ceil((float(xs.max()) + margin_m - ox) / resolution_m)
+    h = math.ceil((float(ys.max()) + margin_m - oy) / resolution_m)
     occ = np.zeros((h, w), dtype=bool)
     rasterize_segments(occ, seg_m, ox, oy, resolution_m)
     if len(pts_m):

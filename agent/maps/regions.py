@@ -30,7 +30,7 @@ def traversable(grid: OccupancyGrid, radius_m: float) -> NDArray[np.bool_]:
 
 def component_at(mask: NDArray[np.bool_], row: int, col: int) -> NDArray[np.bool_]:
     """The 8-connected component of ``mask`` containing (row, col); empty if it is not set."""
-    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    _n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     if not (0 <= row < mask.shape[0] and 0 <= col < mask.shape[1]) or not mask[row, col]:
         return np.zeros_like(mask)
     return np.asarray(labels == labels[row, col])

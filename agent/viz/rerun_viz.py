@@ -63,13 +63,17 @@ def log_map(rec: rr.RecordingStream, grid: OccupancyGrid, path: str = "world/map
     classes[grid.data >= 50] = 2
     rec.log(
         path,
-        rr.AnnotationContext([(0, "unknown", (90, 90, 90)), (1, "free", (235, 235, 235)), (2, "wall", (30, 30, 30))]),
+        rr.AnnotationContext(
+            [(0, "unknown", (90, 90, 90)), (1, "free", (235, 235, 235)), (2, "wall", (30, 30, 30))]
+        ),
         static=True,
     )
     rec.log(
         path,
-        rr.Transform3D(translation=[grid.origin_x_m, grid.origin_y_m, 0.0],
-                       scale=[grid.resolution_m, grid.resolution_m, 1.0]),
+        rr.Transform3D(
+            translation=[grid.origin_x_m, grid.origin_y_m, 0.0],
+            scale=[grid.resolution_m, grid.resolution_m, 1.0],
+        ),
         static=True,
     )
     rec.log(f"{path}/cells", rr.SegmentationImage(classes, draw_order=-10.0), static=True)
@@ -90,11 +94,20 @@ class RerunViz:
         rec.set_time(self.time_name, duration=now)
         for it in items:
             if isinstance(it, VizPoints):
-                rec.log(it.path, rr.Points2D(list(it.positions), radii=it.radius_m, colors=[it.color],
-                                             labels=list(it.labels) or None))
+                rec.log(
+                    it.path,
+                    rr.Points2D(
+                        list(it.positions),
+                        radii=it.radius_m,
+                        colors=[it.color],
+                        labels=list(it.labels) or None,
+                    ),
+                )
             elif isinstance(it, VizLines):
-                rec.log(it.path, rr.LineStrips2D([list(s) for s in it.strips], radii=it.width_m / 2,
-                                                 colors=[it.color]))
+                rec.log(
+                    it.path,
+                    rr.LineStrips2D([list(s) for s in it.strips], radii=it.width_m / 2, colors=[it.color]),
+                )
             elif isinstance(it, VizText):
                 rec.log(it.path, rr.TextLog(it.text, level=it.level))
             elif isinstance(it, VizScalar):

@@ -1,0 +1,94 @@
+"""Robot mode against a P2OS robot emulator standing in for MobileSim: the agent drives the
+robot through the real P2OS driver, avoids walls, and stops the robot when interrupted."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agent.config import load_config
+from agent.core.types import RobotId, Role
+from agent.maps.loader import load_map
+from sim_agent.p2os_emulator import P2osEmulator
+from sim_agent.world import World
+from sim_agent.world_port import WorldRobotPort
+
+P1 = RobotId(Role.PURSUER, 1)
+
+
+@pytest.mark.timeout(120)
+def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
+    """`pe-agent --role pursuer --id 1 --base socket://... --laser mobilesim` searches without
+    hitting walls; SIGINT leaves the robot stopped with its motors disabled."""
+    cfg = load_config(None)
+    grid = load_map("corridor")
+    home = grid.pose("pursuer1")
+    assert home is not None
+    world = World(grid, [(P1, home)], cfg.sim, cfg.robot, np.random.default_rng(0))
+    lock = threading.Lock()
+    emu = P2osEmulator(WorldRobotPort(world, P1, lock))
+    emu.start()
+    stop = threading.Event()
+
+    def physics() -> None:
+        while not stop.is_set():
+            with lock:
+                world.step()
+                world.scan(P1)  # MobileSim's laser
+            time.sleep(0.1)
+
+    threading.Thread(target=physics, daemon=True).start()
+    agent = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "agent.cli",
+            "--role",
+            "pursuer",
+            "--id",
+            "1",
+            "--base",
+            emu.url,
+            "--laser",
+            "mobilesim",
+            "--map",
+            "corridor",
+            "--localization",
+            "truth",
+            "--no-multicast-scouting",
+            "--listen",
+            "tcp/127.0.0.1:0",
+        ],
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        moved = 0.0
+        while moved < 3.0 and time.monotonic() < deadline and agent.poll() is None:
+            time.sleep(0.2)
+            moved = world.robots[P1].path_length_m
+        agent.send_signal(signal.SIGINT)
+        code = agent.wait(timeout=20)
+        _, err = agent.communicate()
+        time.sleep(0.5)
+        assert code == 0, err[-2000:]
+        assert moved >= 3.0, f"robot drove only {moved:.2f} m"
+        assert world.robots[P1].wall_collisions == 0
+        with lock:
+            v_after = world.robots[P1].v_mps
+        assert v_after == pytest.approx(0.0, abs=1e-6)
+        assert not emu.stats().motors_enabled
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        stop.set()
+        emu.stop()
