@@ -155,7 +155,7 @@ class WorldServer:
                 self.invalid += 1
         self.referee.observe(decoded)
         for rid in lost:
-            if rid in self.world.robots and self.world.robots[rid].active:
+            if self.referee.over is None and rid in self.world.robots and self.world.robots[rid].active:
                 log.warning("%s left the game (liveliness token gone)", rid)
                 with self._world_lock:
                     self.world.deactivate(rid)
