@@ -73,7 +73,7 @@ def test_garbage_never_raises_anything_but_message_error(data: bytes) -> None:
 
 @given(st.dictionaries(st.sampled_from(["v", "game", "from", "t", "type", "pose", "vel", "phase", "pos", "cam",
                                         "observer", "reason", "by", "dist", "visited", "target"]),
-                       st.one_of(st.none(), st.integers(), st.floats(), st.text(max_size=8),
+                       st.one_of(st.none(), st.integers(min_value=-(2**63), max_value=2**64 - 1), st.floats(), st.text(max_size=8),
                                  st.lists(st.floats(), max_size=4)), max_size=16))
 def test_wrong_shapes_never_raise_anything_but_message_error(d: dict[str, object]) -> None:
     """Well-formed msgpack maps with wrong contents are rejected cleanly."""
