@@ -29,6 +29,7 @@ from agent.config import (
     load_config,
 )
 from agent.core.types import RobotId, Role
+from agent.drivers.base import DriverError
 from agent.maps.aria import MapFormatError
 
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
@@ -217,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
                 return launcher.run_agent(config, args, RobotId(Role(args.role), args.id))
             return launcher.run_game(config, args)
         return _run_robot(config, args)
-    except (ConfigError, MapFormatError, ValueError) as e:
+    except (ConfigError, MapFormatError, DriverError, ValueError) as e:
         print(f"pe-agent: error: {e}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:

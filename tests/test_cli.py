@@ -85,3 +85,10 @@ def test_lockstep_writes_the_result_json(tmp_path: Path) -> None:
     ):
         assert key in r
     assert r["seed"] == 3 and r["map"] == "corridor"
+
+
+def test_missing_robot_port_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """Robot mode on a port that does not exist exits 2 and names the port."""
+    port = str(tmp_path / "ttyPIONEER")
+    assert main(["--role", "pursuer", "--id", "1", "--base", port, "--no-multicast-scouting"]) == 2
+    assert "ttyPIONEER" in capsys.readouterr().err
