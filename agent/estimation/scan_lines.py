@@ -1,0 +1,318 @@
+"""Line features from one laser scan: Hough transform, gap splitting, total least squares.
+
+A line is ``x cos(alpha) + y sin(alpha) = rho`` in the robot frame (the scan's ``mount`` is
+applied), with ``rho >= 0`` (metres) and ``alpha`` (radians, in [-pi, pi)) the direction from
+the robot to the closest point of the line. That orientation is what lets the SLAM tell the
+two faces of a wall apart. The Hough accumulator (OpenCV, about 3 cm x 1 deg) only proposes
+lines; every segment is refitted by total least squares, because the SICK noise (about 1 cm)
+is much finer than the accumulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.core.types import BeamFlag, LaserScan
+
+
+@dataclass(frozen=True, slots=True)
+class LineConfig:
+    """Tuning of the extractor; distances in metres, angles in radians."""
+
+    min_range_m: float = 0.05
+    max_range_m: float = 20.0  # beams further away are too sparse and noisy for lines
+    rho_step_m: float = 0.03
+    theta_step_rad: float = math.radians(1.0)
+    max_candidates: int = 60  # Hough peaks examined, strongest first
+    candidate_inlier_m: float = 0.06  # point-to-Hough-line distance that counts as support
+    inlier_sigmas: float = 3.0  # points kept by the refit, in residual standard deviations
+    gap_factor: float = 3.0  # split where a gap exceeds this many expected point spacings
+    min_gap_m: float = 0.15
+    max_gap_m: float = 0.6
+    min_points: int = 6
+    min_length_m: float = 0.3
+    max_rms_m: float = 0.025  # curved or cluttered point runs are not lines
+    merge_gap_m: float = 1.5  # collinear pieces closer than this are one wall (doors)
+    sigma_floor_m: float = 0.005  # lower bound of the per-point noise used for covariances
+
+
+@dataclass(frozen=True, slots=True)
+class LineSet:
+    """Lines found in one scan, robot frame; arrays are read-only.
+
+    ``rho`` (K,) m, ``alpha`` (K,) rad, ``cov`` (K, 2, 2) covariance of (rho, alpha) in m²,
+    m·rad, rad²; ``endpoints`` (K, 2, 2) the segment ends ``[[x0, y0], [x1, y1]]`` in m;
+    ``n_points`` (K,) supporting beams.
+    """
+
+    rho: NDArray[np.float64]
+    alpha: NDArray[np.float64]
+    cov: NDArray[np.float64]
+    endpoints: NDArray[np.float64]
+    n_points: NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return len(self.rho)
+
+    @staticmethod
+    def empty() -> LineSet:
+        return LineSet(
+            np.zeros(0), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)),
+            np.zeros(0, dtype=np.int64),
+        )
+
+
+def scan_points(scan: LaserScan, config: LineConfig) -> NDArray[np.float64]:
+    """Cartesian (N, 2) points of the usable beams in the robot frame, in beam order."""
+    r = np.asarray(scan.ranges_m, dtype=np.float64)
+    ok = np.isfinite(r) & (r > config.min_range_m) & (r < min(config.max_range_m, scan.max_range_m))
+    if scan.flags is not None:
+        ok &= np.asarray(scan.flags) == BeamFlag.OK
+    b = scan.bearings_rad[ok] + scan.mount.theta_rad
+    r = r[ok]
+    return np.column_stack(
+        (scan.mount.x_m + r * np.cos(b), scan.mount.y_m + r * np.sin(b))
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _Fit:
+    rho: float
+    alpha: float
+    cov: NDArray[np.float64]
+    rms: float
+
+
+def fit_line_tls(pts: NDArray[np.float64], sigma_floor_m: float) -> _Fit:
+    """Total-least-squares line through ``pts`` (N >= 3) with the covariance of (rho, alpha).
+
+    The normal is the minor axis of the scatter matrix (closed form for 2 x 2). The
+    covariance is sigma² (JᵀJ)⁻¹ with residual Jacobian rows J_i = [-1, s_i] (s_i the
+    position of point i along the line); sigma is the residual RMS, floored.
+    """
+    c = pts.mean(axis=0)
+    d = pts - c
+    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
+    n = np.array([math.cos(alpha), math.sin(alpha)])
+    rho = float(n @ c)
+    if rho < 0.0:
+        n, rho, alpha = -n, -rho, alpha + math.pi
+    alpha = (alpha + math.pi) % (2.0 * math.pi) - math.pi
+    resid = pts @ n - rho
+    ss = float(resid @ resid)
+    var = max(ss / max(len(pts) - 2, 1), sigma_floor_m**2)
+    s = pts @ np.array([-n[1], n[0]])
+    s1, s2, k = float(s.sum()), float(s @ s), len(pts)
+    cov = var / (k * s2 - s1 * s1) * np.array([[s2, s1], [s1, k]])
+    return _Fit(rho, alpha, cov, math.sqrt(ss / k))
+
+
+def _split_runs(
+    pts: NDArray[np.float64], idx: NDArray[np.intp], alpha: float, dphi: float,
+    config: LineConfig,
+) -> list[NDArray[np.intp]]:
+    """Split inlier indices (beam order) where consecutive points are further apart than
+    a few expected spacings r·dphi/|cos(incidence)|, clipped to [min_gap, max_gap]."""
+    p = pts[idx]
+    if len(idx) < 2:
+        return [idx]
+    step = np.hypot(*np.diff(p, axis=0).T)
+    r = np.hypot(p[:-1, 0], p[:-1, 1])
+    bearing = np.arctan2(p[:-1, 1], p[:-1, 0])
+    incid = np.maximum(np.abs(np.cos(bearing - alpha)), 0.2)
+    limit = np.clip(config.gap_factor * r * dphi / incid, config.min_gap_m, config.max_gap_m)
+    cuts = np.flatnonzero(step > limit) + 1
+    return np.split(idx, cuts)
+
+
+def extract_lines(scan: LaserScan, config: LineConfig | None = None) -> LineSet:
+    """Find the wall segments of ``scan`` (see the module docstring for conventions)."""
+    cfg = config or LineConfig()
+    pts = scan_points(scan, cfg)
+    if len(pts) < cfg.min_points:
+        return LineSet.empty()
+    reach = float(np.abs(pts).max()) * math.sqrt(2.0) + cfg.rho_step_m
+    peaks = cv2.HoughLinesPointSet(
+        pts.astype(np.float32).reshape(-1, 1, 2), cfg.max_candidates, cfg.min_points - 1,
+        -reach, reach, cfg.rho_step_m, 0.0, math.pi, cfg.theta_step_rad,
+    )
+    if peaks is None:
+        return LineSet.empty()
+    dphi = abs(scan.angle_increment_rad)
+    cand = peaks.reshape(-1, 3)[:, 1:]
+    dist = np.abs(
+        pts[None, :, 0] * np.cos(cand[:, 1:2]) + pts[None, :, 1] * np.sin(cand[:, 1:2])
+        - cand[:, 0:1]
+    )
+    support = dist < cfg.candidate_inlier_m
+    free = np.ones(len(pts), dtype=bool)
+    out: list[tuple[_Fit, NDArray[np.intp]]] = []
+    c = 0
+    while True:
+        # next candidate that still has enough unclaimed support (one pass per line)
+        left = np.flatnonzero(np.count_nonzero(support[c:] & free, axis=1) >= cfg.min_points)
+        if len(left) == 0:
+            break
+        c += int(left[0])
+        idx = np.flatnonzero(support[c] & free)
+        pieces = [
+            seg for run in _split_runs(pts, idx, float(cand[c, 1]), dphi, cfg)
+            for seg in _refine(pts, run, dphi, cfg)
+        ]
+        for fit, used in _merge_collinear(pts, pieces, cfg):
+            free[used] = False
+            out.append((fit, used))
+        c += 1
+    if not out:
+        return LineSet.empty()
+    return LineSet(
+        np.array([f.rho for f, _ in out]),
+        np.array([f.alpha for f, _ in out]),
+        np.stack([f.cov for f, _ in out]),
+        np.stack([_endpoints(pts, f, i) for f, i in out]),
+        np.array([len(i) for _, i in out], dtype=np.int64),
+    )
+
+
+def _endpoints(pts: NDArray[np.float64], fit: _Fit, idx: NDArray[np.intp]) -> NDArray[np.float64]:
+    """The first and last supporting points (beam order) projected onto the fitted line."""
+    n = np.array([math.cos(fit.alpha), math.sin(fit.alpha)])
+    t = np.array([-n[1], n[0]])
+    s = pts[idx[[0, -1]]] @ t
+    return fit.rho * n[None, :] + s[:, None] * t[None, :]
+
+
+def _length(pts: NDArray[np.float64], fit: _Fit, idx: NDArray[np.intp]) -> float:
+    e = _endpoints(pts, fit, idx)
+    return float(np.hypot(*(e[1] - e[0])))
+
+
+def _refine(
+    pts: NDArray[np.float64], run: NDArray[np.intp], dphi: float, config: LineConfig
+) -> list[tuple[_Fit, NDArray[np.intp]]]:
+    """TLS-fit one run, drop its outliers, split again at the gaps that opens, and refit
+    each piece; keep the clean, long enough pieces."""
+    if len(run) < config.min_points:
+        return []
+    fit = fit_line_tls(pts[run], config.sigma_floor_m)
+    n = np.array([math.cos(fit.alpha), math.sin(fit.alpha)])
+    resid = np.abs(pts[run] @ n - fit.rho)
+    keep = run[resid <= max(config.inlier_sigmas * fit.rms, 2.0 * config.sigma_floor_m)]
+    out = []
+    for piece in _split_runs(pts, keep, fit.alpha, dphi, config):
+        if len(piece) < config.min_points:
+            continue
+        f = fit_line_tls(pts[piece], config.sigma_floor_m)
+        if f.rms <= config.max_rms_m and _length(pts, f, piece) >= config.min_length_m:
+            out.append((f, piece))
+    return out
+
+
+def _merge_collinear(
+    pts: NDArray[np.float64], segs: list[tuple[_Fit, NDArray[np.intp]]], config: LineConfig
+) -> list[tuple[_Fit, NDArray[np.intp]]]:
+    """Join neighbouring pieces of one Hough line (a wall broken by a door or an occluder)
+    when they are closer than ``merge_gap_m`` and still fit one line cleanly: one
+    observation per wall, fitted on all its points, instead of near-duplicates."""
+    segs = sorted(segs, key=lambda s: int(s[1][0]))
+    out: list[tuple[_Fit, NDArray[np.intp]]] = []
+    for fit, idx in segs:
+        if out:
+            last_idx = out[-1][1]
+            gap = float(np.hypot(*(pts[idx[0]] - pts[last_idx[-1]])))
+            if gap <= config.merge_gap_m:
+                both = np.concatenate((last_idx, idx))
+                joint = fit_line_tls(pts[both], config.sigma_floor_m)
+                if joint.rms <= config.max_rms_m:
+                    out[-1] = (joint, both)
+                    continue
+        out.append((fit, idx))
+    return out
+
+
+# ---------------------------------------------------------------- scan-to-scan registration
+
+
+@dataclass(frozen=True, slots=True)
+class MatchConfig:
+    """Point-to-line ICP between consecutive scans (a laser-odometry front end)."""
+
+    max_iterations: int = 15
+    start_pair_m: float = 0.5  # pairing distance of the first iteration ...
+    end_pair_m: float = 0.1  # ... shrinking to this one
+    normal_gap_m: float = 0.3  # neighbours further apart give no normal
+    huber_m: float = 0.03  # residuals beyond this are down-weighted (clutter, moved objects)
+    sigma_m: float = 0.02  # point-to-line noise assumed for the information matrix
+    min_pairs: int = 30
+    converged_m: float = 1e-4
+
+
+@dataclass(frozen=True, slots=True)
+class ScanRef:
+    """Reference points (N, 2) of a scan with unit normals (N, 2), robot frame."""
+
+    points: NDArray[np.float64]
+    normals: NDArray[np.float64]
+
+
+def scan_reference(points: NDArray[np.float64], config: MatchConfig) -> ScanRef:
+    """Points of one scan (beam order) with normals from their two beam neighbours; points
+    whose neighbours are too far apart (edges, clutter) are left out."""
+    if len(points) < 3:
+        return ScanRef(np.zeros((0, 2)), np.zeros((0, 2)))
+    d = points[2:] - points[:-2]
+    span = np.hypot(d[:, 0], d[:, 1])
+    gap = np.maximum(
+        np.hypot(*(points[1:-1] - points[:-2]).T), np.hypot(*(points[2:] - points[1:-1]).T)
+    )
+    ok = (gap < config.normal_gap_m) & (span > 1e-6)
+    n = np.column_stack((-d[:, 1], d[:, 0]))[ok] / span[ok, None]
+    return ScanRef(points[1:-1][ok], n)
+
+
+def register_scans(
+    ref: ScanRef, points: NDArray[np.float64], init: NDArray[np.float64],
+    prior_cov: NDArray[np.float64], config: MatchConfig,
+) -> tuple[NDArray[np.float64], bool]:
+    """Relative pose (x, y, theta) of the current scan's frame in the reference scan's
+    frame, from ``init`` (odometry, covariance ``prior_cov``) by Gauss-Newton point-to-line
+    ICP with Huber weights; the odometry prior keeps it well posed in corridors. Returns
+    (estimate, converged with enough pairs); on failure the estimate is ``init``."""
+    from scipy.spatial import cKDTree
+
+    if len(ref.points) < config.min_pairs or len(points) < config.min_pairs:
+        return init, False
+    tree = cKDTree(ref.points)
+    prior_info = np.linalg.inv(prior_cov)
+    x = init.astype(np.float64).copy()
+    w_sig = 1.0 / config.sigma_m**2
+    for it in range(config.max_iterations):
+        frac = it / max(config.max_iterations - 1, 1)
+        pair_m = config.start_pair_m + (config.end_pair_m - config.start_pair_m) * min(1.0, 2 * frac)
+        c, s = math.cos(x[2]), math.sin(x[2])
+        q = points @ np.array([[c, s], [-s, c]]) + x[:2]
+        dist, j = tree.query(q, distance_upper_bound=pair_m)
+        ok = np.isfinite(dist)
+        if np.count_nonzero(ok) < config.min_pairs:
+            return init, False
+        n, p, qq = ref.normals[j[ok]], ref.points[j[ok]], q[ok]
+        r = np.einsum("ij,ij->i", n, qq - p)
+        dq = np.column_stack((-(qq[:, 1] - x[1]), qq[:, 0] - x[0]))  # d q / d theta
+        jac = np.column_stack((n, np.einsum("ij,ij->i", n, dq)))
+        a = np.abs(r)
+        w = np.where(a <= config.huber_m, 1.0, config.huber_m / np.maximum(a, 1e-12)) * w_sig
+        dx = x - init
+        dx[2] = (dx[2] + math.pi) % (2 * math.pi) - math.pi
+        hess = jac.T @ (jac * w[:, None]) + prior_info
+        grad = jac.T @ (w * r) + prior_info @ dx
+        step = -np.linalg.solve(hess, grad)
+        x += step
+        if it > 2 and abs(step[0]) + abs(step[1]) + abs(step[2]) < config.converged_m:
+            break
+    return x, True
