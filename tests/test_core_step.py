@@ -1,4 +1,4 @@
-"""The agent core: purity, capture criterion, game over, peer loss, search split."""
+"""The agent core: purity, capture criterion, game over, peer loss, team decisions, belief."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 
 from agent.config import load_config
 from agent.coordination.messages import EvaderReport, GameOver, RobotState
+from agent.coordination.policies import CAPTURE_AIM
 from agent.core.step import Inputs, build_context, initial_state, step
 from agent.core.types import Detection, DetectionSet, Odometry, Pose2, Role, RobotId
 from agent.maps.loader import load_map
@@ -56,14 +57,17 @@ def test_pursuer_announces_capture_within_r_s() -> None:
 
 
 def test_no_capture_beyond_r_s_and_pursuit_starts() -> None:
-    """At 3 m the pursuer reports the evader to the team and pursues instead."""
+    """At 3 m the pursuer reports the evader to the team and pursues instead, from the next
+    tick on (its own frames enter the belief together with its teammates')."""
     s = state_for(P1)
     det = DetectionSet(0.1, (Detection(0.0, 3.0),))
     s, out = step(s, Inputs(odometry=(odo(0.1, 2.0, 7.0),), detections=(det,)), 0.1)
     assert not [m for m in out.publish if isinstance(m, GameOver)]
     reports = [m for m in out.publish if isinstance(m, EvaderReport)]
     assert reports and reports[0].position == pytest.approx((5.0, 7.0))
+    s, out = step(s, Inputs(odometry=(odo(0.2, 2.0, 7.0),)), 0.2)
     assert s.phase == "pursue"
+    assert s.decision is not None and s.decision.evader == pytest.approx((5.0, 7.0), abs=0.15)
 
 
 def test_evader_announces_capture_from_pursuer_states() -> None:
@@ -84,26 +88,33 @@ def test_game_over_from_anyone_stops_the_robot() -> None:
 
 
 def test_team_sighting_starts_pursuit() -> None:
-    """An evader report from a teammate switches this pursuer to pursuit of that position."""
+    """An evader report from a teammate switches this pursuer to pursuit: improved-global-max
+    sends it to its point of the circle C around the reported position (eq. 10)."""
     s = state_for(P2)
     rep = EvaderReport(P1, 0.1, Pose2(5.0, 7.0, 0.0), (8.0, 7.0))
     s, _ = step(s, Inputs(odometry=(odo(0.1, 2.0, 7.0),), messages=(rep,)), 0.1)
-    assert s.phase == "pursue" and s.goal is not None and s.goal[0] == pytest.approx(8.0 - 0.4, abs=0.01)
+    r = CAPTURE_AIM * CFG.game.capture_radius_m
+    assert s.phase == "pursue" and s.goal is not None
+    assert s.goal == pytest.approx((8.0 - r, 7.0), abs=0.15)
 
 
-def test_search_is_split_and_a_lost_peer_hands_over_its_share() -> None:
-    """With two pursuers each takes half of the sweep; when one is lost the other takes all."""
-    s = state_for(P1)
-    peer = RobotState(P2, 0.1, Pose2(2.0, 7.5, 0.0), 0.0, 0.0, "search")
-    s, _ = step(s, Inputs(odometry=(odo(0.1, 2.0, 6.5),), messages=(peer,)), 0.1)
-    n = len(s.ctx.search.waypoints)
-    assert s.waypoint is not None and s.waypoint < math.ceil(n / 2)
-    s2 = state_for(P2)
-    s2, _ = step(s2, Inputs(odometry=(odo(0.1, 2.0, 7.5),), messages=(RobotState(P1, 0.1, Pose2(2.0, 6.5, 0.0), 0.0, 0.0, "search"),)), 0.1)
-    assert s2.waypoint is not None and s2.waypoint >= n // 2
-    s2, out = step(s2, Inputs(odometry=(odo(0.2, 2.0, 7.5),), peers_lost=(P1,)), 0.2)
-    assert P1 in s2.lost and P1 not in s2.peers
-    assert s2.waypoint == 0
+def test_pursuers_agree_on_distinct_search_targets_and_drop_a_lost_peer() -> None:
+    """Two pursuers hearing each other compute the same team decision, with distinct search
+    targets, each taking its own; when one is lost the other decides for itself alone."""
+    a, b = state_for(P1, 2.0, 6.5), state_for(P2, 2.0, 7.5)
+    a, out_a = step(a, Inputs(odometry=(odo(0.1, 2.0, 6.5),)), 0.1)
+    b, out_b = step(b, Inputs(odometry=(odo(0.1, 2.0, 7.5),)), 0.1)
+    state_a = [m for m in out_a.publish if isinstance(m, RobotState)]
+    state_b = [m for m in out_b.publish if isinstance(m, RobotState)]
+    a, _ = step(a, Inputs(odometry=(odo(2.0, 2.0, 6.5),), messages=tuple(state_b)), 2.0)
+    b, _ = step(b, Inputs(odometry=(odo(2.0, 2.0, 7.5),), messages=tuple(state_a)), 2.0)
+    assert a.decision is not None and b.decision is not None
+    assert a.decision.targets == b.decision.targets and set(a.decision.targets) == {P1, P2}
+    assert a.decision.targets[P1] != a.decision.targets[P2]
+    assert a.goal == a.decision.targets[P1] and b.goal == b.decision.targets[P2]
+    b, out = step(b, Inputs(odometry=(odo(2.1, 2.0, 7.5),), peers_lost=(P1,)), 2.1)
+    assert P1 in b.lost and P1 not in b.peers
+    assert b.decision is not None and set(b.decision.targets) == {P2}
     assert any("lost" in text for _, text in out.log)
 
 

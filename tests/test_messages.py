@@ -15,10 +15,11 @@ from agent.core.types import Pose2, Role, RobotId
 
 P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)
 SAMPLES = [
-    RobotState(P1, 12.5, Pose2(1.0, -2.0, 0.5), 0.4, -0.1, "pursue", (3.0, 4.0), (1, 5, 9)),
+    RobotState(P1, 12.5, Pose2(1.0, -2.0, 0.5), 0.4, -0.1, "pursue", (3.0, 4.0), RobotId(Role.PURSUER, 2)),
     RobotState(E0, 0.0, Pose2(0.0, 0.0, 0.0), 0.0, 0.0, "wander"),
     EvaderReport(P1, 3.2, Pose2(1.0, 1.0, 0.0), (4.0, 5.0), (0.1, 0.0, 0.0, 0.2), 0.3, 1.0, 8.0),
     EvaderReport(P1, 3.3, Pose2(1.0, 1.0, 0.0), None),
+    EvaderReport(P1, 3.4, Pose2(1.0, 1.0, 0.0), None, None, 0.2, 1.0, 8.0, bytes(range(8)), 123456789),
     GameOver(E0, 71.2, "capture", P1, 0.79),
     GameOver(RobotId(Role.WORLD, 0), 300.0, "timeout"),
 ]
@@ -49,7 +50,8 @@ def test_foreign_game_and_version_are_rejected() -> None:
         ("vel", "fast", "vel"),
         ("phase", "dancing", "phase"),
         ("from", "robot/1", "robot id"),
-        ("visited", [1, -2], "visited"),
+        ("avoiding", "robot/1", "avoiding"),
+        ("avoiding", 3, "avoiding"),
         ("type", "hello", "unknown message type"),
         ("t", True, "finite number"),
     ],
@@ -57,6 +59,25 @@ def test_foreign_game_and_version_are_rejected() -> None:
 def test_malformed_fields_are_rejected(field: str, value: object, match: str) -> None:
     """Each wrong field type or value gives a MessageError that says which field."""
     d = msgpack.unpackb(wire.encode(SAMPLES[0], "g1"))
+    d[field] = value
+    with pytest.raises(MessageError, match=match):
+        wire.decode(msgpack.packb(d), "g1")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("seen", b"abc", "seen"),
+        ("seen", [1, 2], "seen"),
+        ("cells", -1, "cells"),
+        ("cells", 1 << 33, "cells"),
+        ("cells", True, "cells"),
+        ("cam", [0.0, 1.0], "cam"),
+    ],
+)
+def test_malformed_report_fields_are_rejected(field: str, value: object, match: str) -> None:
+    """A camera report whose cast footprint or grid fingerprint is malformed is refused."""
+    d = msgpack.unpackb(wire.encode(SAMPLES[4], "g1"))
     d[field] = value
     with pytest.raises(MessageError, match=match):
         wire.decode(msgpack.packb(d), "g1")
@@ -72,9 +93,10 @@ def test_garbage_never_raises_anything_but_message_error(data: bytes) -> None:
 
 
 @given(st.dictionaries(st.sampled_from(["v", "game", "from", "t", "type", "pose", "vel", "phase", "pos", "cam",
-                                        "observer", "reason", "by", "dist", "visited", "target"]),
+                                        "observer", "reason", "by", "dist", "avoiding", "target",
+                                        "seen", "cells"]),
                        st.one_of(st.none(), st.integers(min_value=-(2**63), max_value=2**64 - 1), st.floats(), st.text(max_size=8),
-                                 st.lists(st.floats(), max_size=4)), max_size=16))
+                                 st.lists(st.floats(), max_size=4), st.binary(max_size=9)), max_size=16))
 def test_wrong_shapes_never_raise_anything_but_message_error(d: dict[str, object]) -> None:
     """Well-formed msgpack maps with wrong contents are rejected cleanly."""
     d.setdefault("v", 1)

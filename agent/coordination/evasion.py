@@ -1,31 +1,91 @@
-"""The evader's first policy: flee from the pursuers once the nearest is within the danger
-distance (the paper, section IV), toward the free space farthest from them.
+"""Evasion policies, switchable by ``config.game.evader_policy``; destinations on the belief
+cells (0.4 m, linked like the planning graph), path lengths by Dijkstra over them.
 
-Ours: among reachable cells the evader can reach before any pursuer (path length scaled by
-the speed ratio, with a safety margin), pick the one farthest from the pursuers; if there is
-none, the one farthest from the pursuers overall.
+* ``limit-cycle`` (the paper, section III.C and IV): once the nearest pursuer is within the
+  danger distance the evader flees, going round the pursuers on limit cycles of radius
+  r > r_s (the navigation layer, :mod:`agent.coordination.limit_cycle`), toward
+  :func:`flee_target`; otherwise it heads for :func:`hide_target`, the free space farthest
+  from the pursuers. Ours: the flee target is the cell farthest from the pursuers among those
+  the evader reaches first (path length scaled by the speed ratio, with a margin).
+* ``static``: the evader stays where it starts.
+* ``random`` (Vidal et al.'s random evader): wanders between random destinations, ignoring
+  the pursuers.
+* ``smart`` (ours, after Vidal et al.'s smart evader and Hespanha et al.'s one-step game):
+  takes the pursuers' shared positions as a worst case, as if each saw all round to its camera
+  range, and heads for :func:`smart_target`: a cell it reaches first and no pursuer sees,
+  farthest from them; it re-plans every second, danger or not.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-from agent.coordination.navigation import PlanningGrid, Point
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.coordination import belief as bel
+from agent.coordination.belief import BeliefGrid
+
+Point = tuple[float, float]
+FLEE_MARGIN_M = 1.0
+
+
+def _distances(
+    cells: BeliefGrid, me: Point, pursuers: list[Point]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Path length (m) from me, and from the nearest pursuer, to every cell."""
+    d = cells.distances_from([me, *pursuers])
+    d_p = d[1:].min(axis=0) if pursuers else np.full(cells.n_nodes, np.inf)
+    return d[0], d_p
+
+
+def hide_target(cells: BeliefGrid, me: Point, pursuers: list[Point]) -> Point:
+    """The reachable cell farthest (path length) from the nearest pursuer."""
+    d_e, d_p = _distances(cells, me, pursuers)
+    score = np.where(np.isfinite(d_e), np.where(np.isfinite(d_p), d_p, 1e9), -np.inf)
+    return cells.xy(int(np.argmax(score)))
 
 
 def flee_target(
-    planner: PlanningGrid,
-    me: Point,
-    pursuers: list[Point],
-    speed_ratio: float,
-    margin_m: float = 1.0,
+    cells: BeliefGrid, me: Point, pursuers: list[Point], speed_ratio: float, margin_m: float = FLEE_MARGIN_M
 ) -> Point:
-    """Escape point (team frame, m). ``speed_ratio`` = evader speed / pursuer speed."""
-    d_p = planner.distances_from(pursuers)
-    d_e = planner.distances_from([me])
+    """Escape point: the cell farthest from the pursuers among those I reach first
+    (``speed_ratio`` = evader speed / pursuer speed); if none, the farthest overall."""
+    d_e, d_p = _distances(cells, me, pursuers)
     ok = np.isfinite(d_e) & np.isfinite(d_p)
     first = ok & (d_e / max(speed_ratio, 1e-3) + margin_m < d_p)
     score = np.where(first, d_p, -np.inf) if first.any() else np.where(ok, d_p, -np.inf)
-    best = int(np.argmax(score))
-    x, y = planner.node_xy(best)
-    return float(x), float(y)
+    return cells.xy(int(np.argmax(score)))
+
+
+def seen_by(cells: BeliefGrid, pursuers: list[Point], range_m: float) -> NDArray[np.bool_]:
+    """Cells within ``range_m`` and line of sight of any pursuer, all round (worst case)."""
+    seen = np.zeros(cells.n_nodes, dtype=bool)
+    for x, y in pursuers:
+        seen[bel.footprint(cells, x, y, 0.0, 2.0 * math.pi, range_m)] = True
+    return seen
+
+
+def smart_target(
+    cells: BeliefGrid,
+    me: Point,
+    pursuers: list[Point],
+    speed_ratio: float,
+    camera_range_m: float,
+    margin_m: float = FLEE_MARGIN_M,
+) -> Point:
+    """The cell farthest from the pursuers among those I reach first and none of them sees;
+    without such a cell, the unseen cell farthest from them, then :func:`flee_target`'s."""
+    d_e, d_p = _distances(cells, me, pursuers)
+    ok = np.isfinite(d_e) & np.isfinite(d_p)
+    hidden = ok & ~seen_by(cells, pursuers, camera_range_m)
+    first = ok & (d_e / max(speed_ratio, 1e-3) + margin_m < d_p)
+    for mask in (first & hidden, hidden, first, ok):
+        if mask.any():
+            return cells.xy(int(np.argmax(np.where(mask, d_p, -np.inf))))
+    return me
+
+
+def random_target(cells: BeliefGrid, rng: np.random.Generator) -> Point:
+    """A uniformly random free cell."""
+    return cells.xy(int(rng.integers(cells.n_nodes)))

@@ -29,8 +29,9 @@ class MessageError(ValueError):
 class RobotState:
     """A robot's own estimate of itself, published every tick.
 
-    ``phase`` is what the robot is doing (search, pursue, flee, idle, stopped); ``target`` the
-    point it drives to; ``visited`` the indices of search waypoints it has covered.
+    ``phase`` is what the robot is doing (search, pursue, flee, hide, wander, idle, stopped);
+    ``target`` the point it drives to; ``avoiding`` the robot it is going round on a limit
+    cycle (the dynamic role rule: that one keeps its course), if any.
     """
 
     sender: RobotId
@@ -40,7 +41,7 @@ class RobotState:
     w_radps: float
     phase: str
     target: tuple[float, float] | None = None
-    visited: tuple[int, ...] = ()
+    avoiding: RobotId | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,7 +50,9 @@ class EvaderReport:
 
     Non-detections matter too (they clear belief), so ``position`` is None when the evader was
     not seen; ``observer`` and the camera's ``fov_rad``/``range_m``/``pan_rad`` describe the
-    footprint that was looked at.
+    footprint that was looked at. ``seen`` optionally carries that footprint already cast on
+    the belief cells (little-endian uint32 cell indices) of the grid whose fingerprint is
+    ``cells_id``, so teammates with the same grid need not cast it again (0: not included).
     """
 
     sender: RobotId
@@ -60,6 +63,8 @@ class EvaderReport:
     pan_rad: float = 0.0
     fov_rad: float = math.radians(60.0)
     range_m: float = 8.0
+    seen: bytes = b""
+    cells_id: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +83,7 @@ class GameOver:
 
 
 Message = RobotState | EvaderReport | GameOver
-_PHASES = ("search", "pursue", "flee", "idle", "stopped", "wander")
+_PHASES = ("search", "pursue", "flee", "hide", "idle", "stopped", "wander")
 _REASONS = ("capture", "timeout", "abort")
 
 
@@ -92,7 +97,7 @@ def encode(msg: Message, game: str) -> bytes:
             "vel": [msg.v_mps, msg.w_radps],
             "phase": msg.phase,
             "target": list(msg.target) if msg.target is not None else None,
-            "visited": list(msg.visited),
+            "avoiding": str(msg.avoiding) if msg.avoiding is not None else None,
             "frame": "team",
         }
     elif isinstance(msg, EvaderReport):
@@ -102,6 +107,8 @@ def encode(msg: Message, game: str) -> bytes:
             "pos": list(msg.position) if msg.position is not None else None,
             "cov": list(msg.covariance) if msg.covariance is not None else None,
             "cam": [msg.pan_rad, msg.fov_rad, msg.range_m],
+            "seen": msg.seen,
+            "cells": msg.cells_id,
             "frame": "team",
         }
     else:
@@ -127,7 +134,10 @@ def _vec(d: dict[str, Any], key: str, n: int, optional: bool = False) -> tuple[f
         return None
     if not isinstance(v, (list, tuple)) or len(v) != n:
         raise MessageError(f"field {key!r} must be a list of {n} numbers, got {v!r}")
-    return tuple(_num({"x": x}, "x") for x in v)
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise MessageError(f"field {key!r} must hold finite numbers, got {x!r}")
+    return tuple(float(x) for x in v)
 
 
 def _robot(text: Any, key: str) -> RobotId:
@@ -163,18 +173,21 @@ def decode(payload: bytes, game: str) -> Message:
         if phase not in _PHASES:
             raise MessageError(f"unknown phase {phase!r}")
         target = _vec(d, "target", 2, optional=True)
-        visited = d.get("visited", [])
-        if not isinstance(visited, list) or not all(
-            isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in visited
-        ):
-            raise MessageError("field 'visited' must be a list of non-negative ints")
-        return RobotState(sender, t, Pose2(x, y, th), v, w, phase, target, tuple(visited))  # type: ignore[arg-type]
+        avoiding = d.get("avoiding")
+        avoided = _robot(avoiding, "avoiding") if avoiding is not None else None
+        return RobotState(sender, t, Pose2(x, y, th), v, w, phase, target, avoided)  # type: ignore[arg-type]
     if kind == "evader":
         ox, oy, oth = _vec(d, "observer", 3)  # type: ignore[misc]
         pos = _vec(d, "pos", 2, optional=True)
         cov = _vec(d, "cov", 4, optional=True)
         pan, fov, rng = _vec(d, "cam", 3)  # type: ignore[misc]
-        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng)  # type: ignore[arg-type]
+        seen = d.get("seen", b"")
+        if not isinstance(seen, bytes) or len(seen) % 4:
+            raise MessageError("field 'seen' must be bytes of uint32 cell indices")
+        cells = d.get("cells", 0)
+        if isinstance(cells, bool) or not isinstance(cells, int) or not 0 <= cells < 1 << 32:
+            raise MessageError(f"field 'cells' must be a 32-bit grid fingerprint, got {cells!r}")
+        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, seen, cells)  # type: ignore[arg-type]
     if kind == "game_over":
         reason = d.get("reason")
         if reason not in _REASONS:

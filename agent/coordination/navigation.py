@@ -3,7 +3,8 @@
 The planner works on a coarse grid (``planning_resolution_m``, 0.2 m by default) whose cells
 are traversable when their centre has at least ``radius + margin`` clearance on the fine map.
 Edges are 8-connected and weighted by length times a clearance penalty, so paths keep to the
-middle of corridors. Shortest paths come from ``scipy.sparse.csgraph.dijkstra`` (compiled,
+middle of corridors and doors; cells with less than ``radius + margin`` clearance (kept so a
+robot pushed near a wall can plan its way out) cost ``SOFT_PENALTY`` times more. Shortest paths come from ``scipy.sparse.csgraph.dijkstra`` (compiled,
 a few ms on a building), not a Python A*.
 
 The follower is ours: it steers toward a carrot ``lookahead_m`` ahead on the path with a
@@ -28,6 +29,7 @@ from agent.maps.regions import clearance_m, component_at, largest_interior_compo
 
 Point = tuple[float, float]
 _DETOUR_M = 1000.0  # cost of entering an avoided disc: only when there is no way round
+SOFT_PENALTY = 6.0  # extra cost factor of cells closer to a wall than radius + margin
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,14 +88,19 @@ class PlanningGrid:
             return (goal,)
         graph = self.graph
         if avoid:
-            xs, ys = self.node_xy(self.graph.indices)
+            xs, ys = self.node_x_m, self.node_y_m
             blocked = np.zeros(len(xs), dtype=bool)
             for ax, ay, ar in avoid:
                 blocked |= (xs - ax) ** 2 + (ys - ay) ** 2 < ar * ar
-            blocked &= (self.graph.indices != s) & (self.graph.indices != g)
+            blocked[[s, g]] = False
             graph = self.graph.copy()
-            graph.data = np.where(blocked, graph.data + _DETOUR_M, graph.data)
-        _, pred = dijkstra(graph, directed=True, indices=s, return_predecessors=True)
+            graph.data = graph.data + _DETOUR_M * blocked[graph.indices]
+        # search near the start first (most paths cost less than 8x the straight distance),
+        # the whole graph if that was not enough
+        limit = 8.0 * math.dist(start, goal) + 5.0
+        _, pred = dijkstra(graph, directed=True, indices=s, return_predecessors=True, limit=limit)
+        if pred[g] < 0:
+            _, pred = dijkstra(graph, directed=True, indices=s, return_predecessors=True)
         if pred[g] < 0:
             return ()
         nodes = [g]
@@ -155,7 +162,7 @@ def build_planning_grid(
     cells = np.flatnonzero(reach.ravel())
     node_of_cell.ravel()[cells] = np.arange(len(cells))
     rows, cols, wts = [], [], []
-    penalty = 1.0 + 2.0 * np.clip(1.0 - clear / 1.0, 0.0, 1.0)
+    penalty = 1.0 + 2.0 * np.clip(1.0 - clear / 1.0, 0.0, 1.0) + SOFT_PENALTY * ~trav
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
         r0, r1 = max(0, -dr), h - max(0, dr)
         c0, c1 = max(0, -dc), w - max(0, dc)
@@ -193,20 +200,24 @@ class FollowerConfig:
     goal_tolerance_m: float = 0.15
 
 
-def carrot(path: tuple[Point, ...], pose: Pose2, lookahead_m: float) -> Point:
-    """The path point ``lookahead_m`` of path length beyond the point closest to ``pose``."""
+def carrot_index(
+    path: tuple[Point, ...], pose: Pose2, lookahead_m: float, window: int = 30
+) -> tuple[int, int]:
+    """Indices of the path point closest to ``pose`` (among the first ``window``: the follower
+    trims what it has passed) and of the carrot ``lookahead_m`` beyond it."""
     best, i = math.inf, 0
-    for k, (x, y) in enumerate(path):
-        d = (x - pose.x_m) ** 2 + (y - pose.y_m) ** 2
+    px, py = pose.x_m, pose.y_m
+    for k, (x, y) in enumerate(path[:window]):
+        d = (x - px) ** 2 + (y - py) ** 2
         if d < best:
             best, i = d, k
     left = lookahead_m
     for k in range(i, len(path) - 1):
         seg = math.dist(path[k], path[k + 1])
         if seg >= left:
-            return path[k + 1]
+            return i, k + 1
         left -= seg
-    return path[-1]
+    return i, len(path) - 1
 
 
 def drive_to(pose: Pose2, target: Point, v_max: float, w_max: float, cfg: FollowerConfig,

@@ -3,8 +3,10 @@
 Order: driver faults stop the robot; limits clamp; the laser's forward clearance caps the
 speed so the robot can always stop before a wall; a time-to-contact check against the
 teammates' shared poses and velocities stops the robot before it reaches another one.
-Lower-id pursuers have priority: the robot that gives way looks further ahead (ours; the
-dynamic-role limit cycles of the coordination layer keep robots from getting there).
+The robot that gives way looks further ahead: the one going round another on a limit cycle
+gives way to it, the one it goes round keeps its course, and otherwise the lower-id pursuer
+has priority (ours; the dynamic-role limit cycles of the coordination layer keep robots from
+getting there).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import math
 
 from agent.config import RobotConfig
 from agent.coordination.messages import RobotState
-from agent.core.types import Pose2, Role, RobotId
+from agent.core.types import Pose2, RobotId, Role
 
 STOP_CLEARANCE_M = 0.4
 CLEARANCE_GAIN_PER_S = 1.0
@@ -64,8 +66,10 @@ def gate(
     front_clearance_m: float,
     limits: RobotConfig,
     faults: bool,
+    avoiding: RobotId | None = None,
 ) -> tuple[float, float]:
-    """The command actually sent to the base (m/s, rad/s)."""
+    """The command actually sent to the base (m/s, rad/s); ``avoiding`` is the robot this
+    one is going round, if any."""
     if faults:
         return 0.0, 0.0
     v, w = clamp(v, w, limits)
@@ -77,7 +81,12 @@ def gate(
             break
         if me.role is Role.PURSUER and p.sender.role is Role.EVADER:
             continue  # closing in on the evader is the point; capture comes before contact
-        horizon = PRIORITY_HORIZON_S if has_priority(me, p.sender) else YIELD_HORIZON_S
+        if p.sender == avoiding:
+            horizon = YIELD_HORIZON_S
+        elif p.avoiding == me or has_priority(me, p.sender):
+            horizon = PRIORITY_HORIZON_S
+        else:
+            horizon = YIELD_HORIZON_S
         if time_to_contact(pose, v, p.pose, p.v_mps, contact) < horizon:
             v = 0.0
     return v, w

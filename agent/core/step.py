@@ -1,51 +1,73 @@
 """The agent core: ``step(state, inputs, now) -> (state, outputs)``.
 
 Deterministic and free of I/O: no sockets, files, clocks, threads or global randomness.
-Randomness (the evader's wandering) comes from generators seeded by (seed, tick), so the same
-inputs give the same outputs on a robot, in multi-process simulation and in lock-step.
+Randomness (the random evader's destinations) comes from generators seeded by (seed, tick),
+so the same inputs give the same outputs on a robot, in multi-process simulation and in
+lock-step.
 
-One step folds the inputs into the state (pose, peers, evader sightings, game over), decides
-what to do (search, pursue, flee, stop), plans a path on the known map, follows it, gates the
-command through the safety rules and emits the messages for the team.
+One step folds the inputs into the state (pose, peers, camera frames into the evader belief,
+game over), decides what to do (the pursuit policy of ``config.game.policy`` on the belief,
+the evasion policy of ``config.game.evader_policy``, or stop), drives there (Move To
+Destination on a path planned on the known map, with Collision Avoidance on limit cycles for
+the paper's policies and the evader), gates the command through the safety rules and emits
+the messages for the team.
+
+Decentralised: every pursuer folds the same camera frames (its own one tick late, with its
+teammates' that arrive then, so in lock-step all beliefs are identical) and decides the team's
+targets from the poses the team published, then takes its own.
 """
 
 from __future__ import annotations
 
-import math
 import copy
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from agent.config import Config
-from agent.coordination import pursuit
-from agent.coordination.evasion import flee_target
+from agent.coordination import belief as bel
+from agent.coordination import evasion, limit_cycle, policies
+from agent.coordination.belief import Belief, BeliefGrid, Frame
+from agent.coordination.limit_cycle import Avoidance, Mover
 from agent.coordination.messages import EvaderReport, GameOver, Message, RobotState
 from agent.coordination.navigation import (
     FollowerConfig,
     PlanningGrid,
     Point,
     build_planning_grid,
-    carrot,
+    carrot_index,
     drive_to,
 )
-from agent.coordination.search import SearchPlan, build_search_plan, my_stretch, next_waypoint
+from agent.coordination.policies import Decision
 from agent.core import safety
 from agent.core.types import (
     DetectionSet,
     LaserScan,
     Odometry,
     Pose2,
-    Role,
     RobotId,
+    Role,
     wrap_angle,
 )
 from agent.maps.grid import OccupancyGrid
-from agent.viz.events import VizItem, VizLines, VizPoints, VizText
+from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
 
 PEER_STALE_S = 3.0
-REVISIT_S = 120.0
 WAYPOINT_REACHED_M = 1.0
+DECIDE_S = 1.0
+SEARCH_DECIDE_S = 2.0
+PAPER_NAVIGATION = ("improved-global-max", "assigned-global-max")
+CYCLE_MARGIN_M = 0.25
+INFLUENCE_M = 1.5
+EVADER_CYCLE_MARGIN_M = 0.5
+STATIC_RANGE_M = 1.5
+UNMAPPED_CLEARANCE_M = 0.3
+PROBE_M = 0.6
+GIVE_WAY_MARGIN_M = 0.12
+BELIEF_VIZ_TICKS = 10
+ROLE_VIZ_TICKS = 5
+STRAIGHT_M = 6.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,7 +78,7 @@ class AgentContext:
     config: Config
     grid: OccupancyGrid
     planner: PlanningGrid
-    search: SearchPlan
+    cells: BeliefGrid
     start_pose: Pose2
     localization: str = "truth"
     seed: int = 0
@@ -72,7 +94,7 @@ def build_context(
     seed: int = 0,
     seeds: list[Point] | None = None,
 ) -> AgentContext:
-    """Precompute the planning graph and the search plan (once per game, tens of ms)."""
+    """Precompute the planning graph and the belief cells (once per game, ~0.1 s)."""
     if localization not in ("truth", "odometry"):
         raise ValueError(f"localization must be 'truth' or 'odometry', got {localization!r}")
     g = config.game
@@ -83,10 +105,8 @@ def build_context(
         g.planning_resolution_m,
         seeds=seeds or [(start_pose.x_m, start_pose.y_m)],
     )
-    return AgentContext(
-        me, config, grid, planner, build_search_plan(planner, g.search_spacing_m),
-        start_pose, localization, seed,
-    )
+    cells = bel.build_belief_grid(grid, planner, g.evader_speed_mps)
+    return AgentContext(me, config, grid, planner, cells, start_pose, localization, seed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,7 +124,12 @@ class AgentState:
     """Everything the agent remembers between ticks.
 
     :func:`step` never modifies the state it is given: it works on a shallow copy and
-    replaces (never mutates) the dicts and tuples inside.
+    replaces (never mutates) the dicts, tuples and arrays inside.
+    ``belief`` is the team's evader belief (pursuers only); ``pending`` this pursuer's own
+    camera frames, folded on the next tick together with the teammates'; ``decision`` the
+    last team decision of the pursuit policy; ``avoidance`` the active limit cycle, if any;
+    ``published`` the state this robot last told the team (what its teammates decide from);
+    ``fresh`` the peers heard from recently (refreshed every tick).
     """
 
     ctx: AgentContext
@@ -115,19 +140,25 @@ class AgentState:
     phase: str = "search"
     peers: dict[RobotId, RobotState] = field(default_factory=dict)
     peer_seen_s: dict[RobotId, float] = field(default_factory=dict)
+    fresh: tuple[RobotState, ...] = ()
     lost: frozenset[RobotId] = frozenset()
     sighting: Sighting | None = None
-    own_sighting_s: float = -math.inf
-    visits: dict[int, float] = field(default_factory=dict)
+    belief: Belief | None = None
+    pending: tuple[Frame, ...] = ()
+    decision: Decision | None = None
+    decided_s: float = -math.inf
     goal: Point | None = None
+    goal_s: float = -math.inf
     path: tuple[Point, ...] = ()
     path_goal: Point | None = None
     path_stamp_s: float = -math.inf
-    waypoint: int | None = None
     n_avoiding: int = 0
+    avoidance: Avoidance | None = None
     front_clearance_m: float = math.inf
+    unmapped: Point | None = None
     game_over: GameOver | None = None
     camera_pan_rad: float = 0.0
+    published: RobotState | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,24 +185,33 @@ class Outputs:
 
 
 def initial_state(ctx: AgentContext) -> AgentState:
-    return AgentState(ctx=ctx)
+    """A fresh agent; pursuers start from the uniform belief (nothing known)."""
+    state = AgentState(ctx=ctx)
+    if ctx.me.role is Role.PURSUER:
+        state.belief = bel.uniform(ctx.cells)
+    return state
 
 
 def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Outputs]:
     """Advance the agent by one tick at time ``now`` (s, the agent's clock)."""
+    before = state
     state = copy.copy(state)
     ctx = state.ctx
     log: list[tuple[str, str]] = []
     publish: list[Message] = []
     state = _fold_odometry(state, inputs.odometry)
     state = _fold_scans(state, inputs.scans)
-    state = _fold_messages(state, inputs.messages, now, log)
+    state, frames = _fold_messages(state, inputs.messages, now, log)
     state = _fold_lost(state, inputs.peers_lost, log)
     state, reports = _fold_detections(state, inputs.detections)
     publish.extend(reports)
+    if state.belief is not None:
+        state.belief = bel.fold(ctx.cells, state.belief, [*state.pending, *frames])
+        state.pending = tuple(_frame(r, ctx.cells) for r in reports)
     for fault in inputs.faults:
         log.append(("WARN", f"driver fault: {fault}"))
     state.tick += 1
+    state.fresh = _fresh_peers(state, now)
 
     if state.pose is None:
         return state, Outputs((0.0, 0.0), tuple(publish), log=tuple(log))
@@ -184,7 +224,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
             state.game_over = over
 
     if state.game_over is not None:
-        state.phase, state.path, state.goal = "stopped", (), None
+        state.phase, state.path, state.goal, state.avoidance = "stopped", (), None, None
         v, w = 0.0, 0.0
     elif ctx.me.role is Role.PURSUER:
         state, (v, w) = _pursuer_decide(state, now)
@@ -192,21 +232,25 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
         state, (v, w) = _evader_decide(state, now)
 
     if state.game_over is None:
+        avoiding = state.avoidance.obstacle if state.avoidance is not None else None
         v, w = safety.gate(
             v,
             w,
             pose=state.pose,
             me=ctx.me,
-            peers=_fresh_peers(state, now),
+            peers=list(state.fresh),
             front_clearance_m=state.front_clearance_m,
             limits=ctx.config.robot,
             faults=bool(inputs.faults),
+            avoiding=avoiding,
         )
     state.v_mps, state.w_radps = v, w
     state.camera_pan_rad = _camera_pan(state, now)
-    publish.append(_own_state(state, now))
+    own = _own_state(state, now)
+    state.published = own
+    publish.append(own)
     return state, Outputs(
-        (v, w), tuple(publish), state.camera_pan_rad, _viz(state), tuple(log)
+        (v, w), tuple(publish), state.camera_pan_rad, _viz(state, before), tuple(log)
     )
 
 
@@ -227,7 +271,9 @@ def _fold_odometry(state: AgentState, odom: tuple[Odometry, ...]) -> AgentState:
 
 def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
     """Free distance straight ahead: the nearest laser return inside the band the robot's
-    body sweeps when driving forward (robot radius + 5 cm each side)."""
+    body sweeps when driving forward (robot radius + 5 cm each side); and the nearest return
+    within :data:`STATIC_RANGE_M` that the known map does not explain (an unmapped obstacle,
+    or a robot; :func:`_static_obstacles` drops those near known robots)."""
     if not scans:
         return state
     s = scans[-1]
@@ -238,18 +284,48 @@ def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
     r = s.ranges_m[valid]
     x = s.mount.x_m + r * np.cos(b)
     y = s.mount.y_m + r * np.sin(b)
-    band = (x > 0.0) & (np.abs(y) < state.ctx.config.robot.radius_m + 0.05)
+    radius = state.ctx.config.robot.radius_m
+    band = (x > 0.0) & (np.abs(y) < radius + 0.05)
     state.front_clearance_m = float(x[band].min()) if band.any() else math.inf
+    state.unmapped = None
+    # only what lies ahead within reach of a limit cycle can obstruct the way
+    near = np.flatnonzero((x > 0.0) & (x < STATIC_RANGE_M) & (np.abs(y) < radius + CYCLE_MARGIN_M))
+    if state.pose is not None and len(near):
+        p, planner = state.pose, state.ctx.planner
+        c, sn = math.cos(p.theta_rad), math.sin(p.theta_rad)
+        wx = p.x_m + c * x[near] - sn * y[near]
+        wy = p.y_m + sn * x[near] + c * y[near]
+        h, w = planner.shape
+        row = np.clip(((wy - planner.origin_y_m) / planner.resolution_m).astype(np.intp), 0, h - 1)
+        col = np.clip(((wx - planner.origin_x_m) / planner.resolution_m).astype(np.intp), 0, w - 1)
+        odd = np.flatnonzero(planner.clearance[row, col] > UNMAPPED_CLEARANCE_M)
+        if len(odd):
+            k = odd[np.argmin(r[near][odd])]
+            state.unmapped = (float(wx[k]), float(wy[k]))
     return state
+
+
+def _frame(r: EvaderReport, cells: BeliefGrid) -> Frame:
+    """A report as belief evidence; its cast footprint is used when cast on the same cells."""
+    o = r.observer
+    seen = None
+    if r.seen and r.cells_id == cells.fingerprint:
+        seen = np.frombuffer(r.seen, dtype="<u4").astype(np.int64)
+        if seen.max() >= cells.n_nodes:
+            seen = None
+    return Frame(
+        r.stamp_s, (o.x_m, o.y_m, o.theta_rad), r.pan_rad, r.fov_rad, r.range_m, r.position, r.covariance, seen
+    )
 
 
 def _fold_messages(
     state: AgentState, msgs: tuple[Message, ...], now: float, log: list[tuple[str, str]]
-) -> AgentState:
+) -> tuple[AgentState, list[Frame]]:
     if not msgs:
-        return state
+        return state, []
     peers, seen = dict(state.peers), dict(state.peer_seen_s)
     sighting, over, lost = state.sighting, state.game_over, state.lost
+    frames: list[Frame] = []
     for m in msgs:
         if m.sender == state.ctx.me:
             continue
@@ -260,6 +336,7 @@ def _fold_messages(
                 lost = lost - {m.sender}
                 log.append(("INFO", f"peer {m.sender} is back"))
         elif isinstance(m, EvaderReport):
+            frames.append(_frame(m, state.ctx.cells))
             if m.position is not None and (sighting is None or m.stamp_s > sighting.stamp_s):
                 sighting = Sighting(m.position, m.stamp_s, m.sender, m.covariance)
         elif isinstance(m, GameOver) and over is None:
@@ -267,7 +344,7 @@ def _fold_messages(
             log.append(("INFO", f"game over ({m.reason}) announced by {m.sender}"))
     state.peers, state.peer_seen_s, state.lost = peers, seen, lost
     state.sighting, state.game_over = sighting, over
-    return state
+    return state, frames
 
 
 def _fold_lost(
@@ -278,7 +355,7 @@ def _fold_lost(
     peers = {k: v for k, v in state.peers.items() if k not in lost}
     seen = {k: v for k, v in state.peer_seen_s.items() if k not in lost}
     for r in lost:
-        log.append(("WARN", f"peer {r} lost; search split among the rest"))
+        log.append(("WARN", f"peer {r} lost; the team decides without it"))
     state.peers, state.peer_seen_s = peers, seen
     state.lost = state.lost | frozenset(lost)
     return state
@@ -286,14 +363,14 @@ def _fold_lost(
 
 def _fold_detections(
     state: AgentState, sets: tuple[DetectionSet, ...]
-) -> tuple[AgentState, list[Message]]:
+) -> tuple[AgentState, list[EvaderReport]]:
     if not sets or state.pose is None or state.ctx.me.role is not Role.PURSUER:
         return state, []
-    reports: list[Message] = []
-    sighting, own = state.sighting, state.own_sighting_s
+    reports: list[EvaderReport] = []
+    sighting = state.sighting
     pose = state.pose
+    min_conf = state.ctx.config.game.min_detection_confidence
     for ds in sets:
-        min_conf = state.ctx.config.game.min_detection_confidence
         best = max((d for d in ds.detections if d.confidence >= min_conf), key=lambda d: d.confidence, default=None)
         pos: Point | None = None
         cov: tuple[float, float, float, float] | None = None
@@ -306,24 +383,30 @@ def _fold_detections(
             cov = (c * c * sr2 + s * s * sb2, c * s * (sr2 - sb2), c * s * (sr2 - sb2), s * s * sr2 + c * c * sb2)
             if sighting is None or ds.stamp_s >= sighting.stamp_s:
                 sighting = Sighting(pos, ds.stamp_s, state.ctx.me, cov)
-            own = ds.stamp_s
+        seen = b""
+        if pos is None:  # cast the footprint once, for the whole team
+            cells = state.ctx.cells
+            nodes = bel.footprint(cells, pose.x_m, pose.y_m, pose.theta_rad + ds.camera_pan_rad, ds.fov_rad, ds.max_range_m)
+            seen = nodes.astype("<u4").tobytes()
         reports.append(
             EvaderReport(
-                state.ctx.me, ds.stamp_s, pose, pos, cov, ds.camera_pan_rad, ds.fov_rad, ds.max_range_m
+                state.ctx.me, ds.stamp_s, pose, pos, cov, ds.camera_pan_rad, ds.fov_rad, ds.max_range_m,
+                seen, state.ctx.cells.fingerprint if pos is None else 0,
             )
         )
-    state.sighting, state.own_sighting_s = sighting, own
+    state.sighting = sighting
     return state, reports
 
 
 # ---------------------------------------------------------------- decisions
 
 
-def _fresh_peers(state: AgentState, now: float) -> list[RobotState]:
-    return [
+def _fresh_peers(state: AgentState, now: float) -> tuple[RobotState, ...]:
+    """The peers heard from within :data:`PEER_STALE_S`, in id order."""
+    return tuple(
         p for r, p in sorted(state.peers.items())
         if now - state.peer_seen_s.get(r, -math.inf) < PEER_STALE_S
-    ]
+    )
 
 
 def _check_capture(state: AgentState, now: float) -> GameOver | None:
@@ -340,7 +423,7 @@ def _check_capture(state: AgentState, now: float) -> GameOver | None:
             if d <= r_s:
                 return GameOver(me, now, "capture", me, d)
         return None
-    for p in _fresh_peers(state, now):
+    for p in state.fresh:
         if p.sender.role is Role.PURSUER and now - p.stamp_s <= 0.5:
             d = math.dist(here, (p.pose.x_m, p.pose.y_m))
             if d <= r_s:
@@ -348,49 +431,52 @@ def _check_capture(state: AgentState, now: float) -> GameOver | None:
     return None
 
 
-def _team(state: AgentState, now: float) -> list[RobotId]:
-    team = {state.ctx.me}
-    team.update(p.sender for p in _fresh_peers(state, now) if p.sender.role is Role.PURSUER)
-    return sorted(team)
-
-
-def _covered(state: AgentState, now: float) -> frozenset[int]:
-    mine = {i for i, t in state.visits.items() if now - t < REVISIT_S}
-    for p in _fresh_peers(state, now):
-        mine.update(p.visited)
-    return frozenset(mine)
+def _team(state: AgentState, now: float) -> dict[RobotId, Point]:
+    """The pursuers' positions as the team shared them last tick (this robot's own
+    published pose, its current one on the first tick), the input every pursuer decides on."""
+    assert state.pose is not None
+    mine = state.published.pose if state.published is not None else state.pose
+    team = {state.ctx.me: (mine.x_m, mine.y_m)}
+    for p in state.fresh:
+        if p.sender.role is Role.PURSUER:
+            team[p.sender] = (p.pose.x_m, p.pose.y_m)
+    return team
 
 
 def _pursuer_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[float, float]]:
-    ctx, pose = state.ctx, state.pose
-    assert pose is not None
+    ctx, pose, belief = state.ctx, state.pose, state.belief
+    assert pose is not None and belief is not None
     g = ctx.config.game
-    here = (pose.x_m, pose.y_m)
-    s = state.sighting
-    if s is not None and now - s.stamp_s < g.sighting_timeout_s:
-        goal = pursuit.capture_point(s.position, here, 0.5 * g.capture_radius_m)
-        state.phase = "pursue"
-        return _go(state, goal, now, g.pursuer_speed_mps, replan_s=0.5, stop_at_m=0.0)
-
-    visits = state.visits
-    if state.waypoint is not None and math.dist(here, ctx.search.waypoints[state.waypoint]) < WAYPOINT_REACHED_M:
-        visits = {**visits, state.waypoint: now}
-    state.visits = visits
-    if s is not None and now - s.stamp_s < 3 * g.sighting_timeout_s and math.dist(here, s.position) > 1.0:
-        # lost the evader: look where it was last seen before sweeping again
-        state.phase, state.waypoint = "search", None
-        return _go(state, s.position, now, g.pursuer_speed_mps, replan_s=3.0)
+    tracking = belief.detected_s >= now - g.sighting_timeout_s
     team = _team(state, now)
-    mine = my_stretch(ctx.search, len(team), team.index(ctx.me))
-    covered = _covered(state, now)
-    here_wp = state.waypoint
-    wp = next_waypoint(ctx.search, mine, covered, here_wp)
-    if wp is None:  # everything swept recently: start the sweep again
-        state.visits = {}
-        wp = next_waypoint(ctx.search, mine, frozenset(), here_wp)
-    assert wp is not None
-    state.phase, state.waypoint = "search", wp
-    return _go(state, ctx.search.waypoints[wp], now, g.pursuer_speed_mps, replan_s=5.0)
+    prev = state.decision
+    period = DECIDE_S if tracking else SEARCH_DECIDE_S
+    due = (
+        prev is None
+        or prev.tracking != tracking
+        or set(prev.targets) != ({ctx.me} if g.policy == "local-max" else set(team))
+        or math.floor(now / period) != math.floor(state.decided_s / period)
+    )
+    if due:
+        predicted = bel.predict(ctx.cells, belief.p, now + g.period_s - belief.stamp_s)
+        state.decision = policies.decide(
+            g.policy, ctx.cells, predicted, team, tracking, g.capture_radius_m, ctx.me, prev, pose.theta_rad
+        )
+        state.decided_s = now
+    elif tracking:
+        # the symmetric random walk does not move the belief's mode: q* from the posterior
+        assert prev is not None
+        state.decision = policies.follow(prev, ctx.cells, belief.p, team, g.capture_radius_m)
+    assert state.decision is not None
+    goal = state.decision.targets[ctx.me]
+    state.phase = "pursue" if tracking else "search"
+    speed = g.pursuer_speed_mps
+    replan_s = 2.0 if tracking else 5.0
+    if g.policy in PAPER_NAVIGATION:
+        movers = [_mover(p) for p in state.fresh if p.sender.role is Role.PURSUER]
+        radius = 2.0 * ctx.config.robot.radius_m + CYCLE_MARGIN_M
+        return _navigate(state, goal, now, speed, replan_s, movers, radius, yield_always=False)
+    return _go(state, goal, now, speed, replan_s, _obstacles(state, goal, now))
 
 
 def _evader_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[float, float]]:
@@ -398,23 +484,46 @@ def _evader_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[flo
     assert pose is not None
     g = ctx.config.game
     here = (pose.x_m, pose.y_m)
-    hunters = [
-        (p.pose.x_m, p.pose.y_m) for p in _fresh_peers(state, now) if p.sender.role is Role.PURSUER
-    ]
+    policy = g.evader_policy
+    if policy == "static":
+        state.phase, state.goal, state.path = "idle", None, ()
+        return state, (0.0, 0.0)
+    if policy == "random":
+        goal = state.goal
+        if goal is None or math.dist(here, goal) < WAYPOINT_REACHED_M:
+            rng = np.random.default_rng([ctx.seed, ctx.me.number, state.tick])
+            goal = evasion.random_target(ctx.cells, rng)
+        state.phase = "wander"
+        return _go(state, goal, now, 0.6 * g.evader_speed_mps, 5.0, ())
+    pursuers = [p for p in state.fresh if p.sender.role is Role.PURSUER]
+    hunters = [(p.pose.x_m, p.pose.y_m) for p in pursuers]
     near = min((math.dist(here, h) for h in hunters), default=math.inf)
-    if near < g.danger_distance_m:
-        if state.phase != "flee" or now - state.path_stamp_s > 1.0 or state.goal is None:
-            goal = flee_target(ctx.planner, here, hunters, g.evader_speed_mps / g.pursuer_speed_mps)
-        else:
-            goal = state.goal
-        state.phase = "flee"
-        return _go(state, goal, now, g.evader_speed_mps, replan_s=1.0)
+    ratio = g.evader_speed_mps / g.pursuer_speed_mps
+    speed = g.evader_speed_mps
+    if policy == "smart" or near < g.danger_distance_m:
+        phase, every = "flee", 1.0
+    else:
+        phase, every, speed = "hide", 3.0, 0.6 * g.evader_speed_mps
     goal = state.goal
-    if state.phase != "wander" or goal is None or math.dist(here, goal) < WAYPOINT_REACHED_M:
-        rng = np.random.default_rng([ctx.seed, ctx.me.number, state.tick])
-        goal = ctx.search.waypoints[int(rng.integers(len(ctx.search.waypoints)))]
-    state.phase = "wander"
-    return _go(state, goal, now, 0.6 * g.evader_speed_mps, replan_s=5.0)
+    if goal is None or state.phase != phase or now - state.goal_s >= every:
+        if policy == "smart":
+            goal = evasion.smart_target(ctx.cells, here, hunters, ratio, ctx.config.sim.camera_range_m)
+        elif phase == "flee":
+            goal = evasion.flee_target(ctx.cells, here, hunters, ratio)
+        else:
+            goal = evasion.hide_target(ctx.cells, here, hunters)
+        state.goal_s = now
+    state.phase = phase
+    radius = g.capture_radius_m + EVADER_CYCLE_MARGIN_M
+    return _navigate(state, goal, now, speed, 3.0, [_mover(p) for p in pursuers], radius, yield_always=True)
+
+
+def _mover(p: RobotState) -> Mover:
+    c, s = math.cos(p.pose.theta_rad), math.sin(p.pose.theta_rad)
+    return Mover(p.sender, (p.pose.x_m, p.pose.y_m), (p.v_mps * c, p.v_mps * s), p.target, p.avoiding)
+
+
+# ---------------------------------------------------------------- navigation
 
 
 def _go(
@@ -423,34 +532,171 @@ def _go(
     now: float,
     speed: float,
     replan_s: float,
+    discs: tuple[tuple[float, float, float], ...] | list[tuple[float, float, float]],
     stop_at_m: float = 0.0,
 ) -> tuple[AgentState, tuple[float, float]]:
-    """Move To Destination: straight when the segment is clear, else along a planned path
-    that goes round the robots this one must give way to."""
+    """Move To Destination: straight when the goal is near (:data:`STRAIGHT_M`) and the
+    segment is clear, else along a path planned on the inflated map that goes round ``discs``
+    (x, y, radius in m)."""
     ctx, pose = state.ctx, state.pose
     assert pose is not None
     here = (pose.x_m, pose.y_m)
     planner = ctx.planner
-    discs = _obstacles(state, goal, now)
     path = state.path
-    if planner.segment_clear(here, goal) and not any(_near_segment((x, y), here, goal, r) for x, y, r in discs):
+    if (
+        math.dist(here, goal) < STRAIGHT_M
+        and planner.segment_clear(here, goal)
+        and not any(_near_segment((x, y), here, goal, r) for x, y, r in discs)
+    ):
         path, stamp, pgoal = (goal,), now, goal
     elif (
         not path
         or state.path_goal is None
-        or math.dist(state.path_goal, goal) > 0.5
-        or now - state.path_stamp_s > (min(replan_s, 1.0) if discs else replan_s)
+        or math.dist(state.path_goal, goal) > max(0.5, 0.25 * math.dist(here, goal))
+        or now - state.path_stamp_s > (min(replan_s, 2.0) if discs else replan_s)
         or len(discs) != state.n_avoiding
     ):
-        path, stamp, pgoal = planner.plan(here, goal, discs), now, goal
+        path, stamp, pgoal = planner.plan(here, goal, tuple(discs)), now, goal
     else:
         stamp, pgoal = state.path_stamp_s, state.path_goal
-    state.goal, state.path, state.path_goal, state.path_stamp_s = goal, path, pgoal, stamp
     state.n_avoiding = len(discs)
     if not path:
+        state.goal, state.path, state.path_goal, state.path_stamp_s = goal, path, pgoal, stamp
         return state, (0.0, 0.0)
-    target = carrot((here, *path), pose, ctx.follower.lookahead_m)
+    closest, k = carrot_index(path, pose, ctx.follower.lookahead_m)
+    target = path[k]
+    # drop the points already passed, keeping the closest (the follower's work stays small)
+    path = path[closest:]
+    state.goal, state.path, state.path_goal, state.path_stamp_s = goal, path, pgoal, stamp
     return state, drive_to(pose, target, speed, ctx.config.robot.max_w_radps, ctx.follower, stop_at_m)
+
+
+def _way_ahead(state: AgentState, here: Point, distance_m: float) -> Point:
+    """The point ``distance_m`` along the current path (its end if shorter)."""
+    left = distance_m
+    prev = here
+    for q in state.path:
+        seg = math.dist(prev, q)
+        if seg >= left:
+            t = left / seg
+            return prev[0] + t * (q[0] - prev[0]), prev[1] + t * (q[1] - prev[1])
+        left -= seg
+        prev = q
+    return prev
+
+
+def _navigate(
+    state: AgentState,
+    goal: Point,
+    now: float,
+    speed: float,
+    replan_s: float,
+    movers: list[Mover],
+    radius_m: float,
+    yield_always: bool,
+) -> tuple[AgentState, tuple[float, float]]:
+    """The paper's navigation: Move To Destination on the planned path, switching to
+    Collision Avoidance on a limit cycle around a robot that obstructs the way (the dynamic
+    role rule of :func:`limit_cycle.must_avoid`; ``yield_always``: this robot gives way to
+    every one, as the evader does) or around an unmapped obstacle seen by the laser.
+
+    The cycle's direction comes from eq. (16)-(17) at the start of the avoidance and is kept
+    until it ends (hysteresis). Where walls leave no room for the cycle (the flow points into
+    a non-traversable cell within :data:`PROBE_M`), the robot instead follows a path planned
+    round the obstacle's disc, keeping its role."""
+    ctx, pose = state.ctx, state.pose
+    assert pose is not None
+    here = (pose.x_m, pose.y_m)
+    discs = [(*m.position, radius_m) for m in movers if math.dist(here, m.position) < 5.0] if yield_always else []
+    way = _way_ahead(state, here, 2.0) if state.path else goal
+    dx, dy = way[0] - here[0], way[1] - here[1]
+    norm = math.hypot(dx, dy)
+    vel = (speed * dx / norm, speed * dy / norm) if norm > 1e-6 else (0.0, 0.0)
+    cur = state.avoidance
+    me = Mover(ctx.me, here, vel, goal, cur.obstacle if cur is not None else None)
+    best: tuple[float, Mover | None, Point, Point, float] | None = None
+    for m in movers:
+        d = math.dist(here, m.position)
+        if d > radius_m + INFLUENCE_M:
+            continue
+        keep = (
+            cur is not None
+            and cur.obstacle == m.rid
+            and not limit_cycle.passed(here, way, m.position, radius_m)
+            and (yield_always or m.avoiding != ctx.me or limit_cycle.yields(me, m))
+        )
+        if yield_always:
+            hit = limit_cycle.obstructs(here, vel, m.position, m.velocity, radius_m)
+        else:
+            hit = limit_cycle.must_avoid(me, m, radius_m)
+        if (keep or hit) and (best is None or d < best[0]):
+            best = (d, m, m.position, m.velocity, radius_m)
+    static = _static_obstacle(state)
+    if static is not None:
+        r_static = ctx.config.robot.radius_m + CYCLE_MARGIN_M
+        d = math.dist(here, static)
+        keep = cur is not None and cur.obstacle is None and not limit_cycle.passed(here, way, static, r_static)
+        if (keep or limit_cycle.obstructs(here, vel, static, (0.0, 0.0), r_static)) and (best is None or d < best[0]):
+            best = (d, None, static, (0.0, 0.0), r_static)
+    if best is None:
+        state.avoidance = None
+        return _go(state, goal, now, speed, replan_s, discs)
+    _, other, centre, cvel, radius = best
+    rid = other.rid if other is not None else None
+    if cur is not None and cur.obstacle == rid:
+        sigma, since, spot = cur.sigma, cur.since_s, cur.spot
+    else:
+        sigma, since, spot = limit_cycle.choose_sigma(limit_cycle.rho(here, way, centre)), now, None
+    state.avoidance = Avoidance(rid, centre, sigma, radius, since, spot)
+    state.goal = goal
+    heading = limit_cycle.heading(here, centre, cvel, sigma, radius, speed)
+    probe = (here[0] + PROBE_M * math.cos(heading), here[1] + PROBE_M * math.sin(heading))
+    if spot is None and ctx.planner.segment_clear(here, probe):
+        return state, limit_cycle.control(
+            pose, centre, cvel, sigma, radius, speed, ctx.config.robot.max_w_radps, ctx.follower.k_heading
+        )
+    if yield_always:
+        return _go(state, goal, now, speed, replan_s, discs)
+    if other is None or math.hypot(*cvel) < 0.05:
+        return _go(state, goal, now, speed, replan_s, [(*centre, radius)])
+    return _give_way(state, other, speed)
+
+
+def _give_way(state: AgentState, keeper: Mover, speed: float) -> tuple[AgentState, tuple[float, float]]:
+    """No room for the limit cycle round a moving robot (a corridor, a door): step aside to the
+    nearest spot clear of its way and wait there until it has passed (ours)."""
+    ctx, pose, a = state.ctx, state.pose, state.avoidance
+    assert pose is not None and a is not None
+    here = (pose.x_m, pose.y_m)
+    planner = ctx.planner
+    spot = a.spot
+    if spot is None:
+        spot = here
+        clear = 2.0 * ctx.config.robot.radius_m + GIVE_WAY_MARGIN_M
+        for i in limit_cycle.give_way_spot(planner.node_x_m, planner.node_y_m, here, keeper, clear)[:20]:
+            p = (float(planner.node_x_m[i]), float(planner.node_y_m[i]))
+            if planner.segment_clear(here, p):
+                spot = p
+                break
+        state.avoidance = replace(a, spot=spot)
+    if math.dist(here, spot) < 0.15:
+        return state, (0.0, 0.0)
+    return state, drive_to(pose, spot, speed, ctx.config.robot.max_w_radps, ctx.follower, stop_at_m=0.05)
+
+
+def _static_obstacle(state: AgentState) -> Point | None:
+    """The laser's unmapped return, unless it is a known robot (a teammate's shared pose, or
+    the evader estimate: pursuers close in on it, they do not go round it)."""
+    p = state.unmapped
+    if p is None:
+        return None
+    near = [(q.pose.x_m, q.pose.y_m) for q in state.peers.values()]
+    if state.decision is not None and state.decision.evader is not None:
+        near.append(state.decision.evader)
+    reach = state.ctx.config.robot.radius_m + 0.35
+    if any(math.dist(p, q) < reach for q in near):
+        return None
+    return p
 
 
 def _near_segment(p: Point, a: Point, b: Point, radius_m: float) -> bool:
@@ -463,13 +709,13 @@ def _near_segment(p: Point, a: Point, b: Point, radius_m: float) -> bool:
 
 
 def _obstacles(state: AgentState, goal: Point, now: float) -> list[tuple[float, float, float]]:
-    """Robots this one plans around (x, y, radius in m).
+    """Robots this pursuer plans around (x, y, radius in m): the platform's navigation, used
+    by the baseline policies (global-max, local-max).
 
-    The paper's role rule (section III.B.3): when P_i obstructs P_j's way, P_j avoids it and
-    P_i keeps its course as the dynamic obstacle. Ours: obstruction = lying within two radii
-    plus a margin of the next 3 m of the way, now or 1 s ahead at the shared velocity; when
-    each obstructs the other, the lower id keeps its course. The evader plans round every
-    pursuer at r_s plus a margin.
+    An approximation of the paper's role rule (section III.B.3) by re-planning: when P_i
+    obstructs P_j's way, P_j plans round it and P_i keeps its course. Obstruction = lying
+    within two radii plus a margin of the next 3 m of the way, now or 1 s ahead at the shared
+    velocity; when each obstructs the other, the lower id keeps its course.
     """
     ctx, pose = state.ctx, state.pose
     assert pose is not None
@@ -478,13 +724,10 @@ def _obstacles(state: AgentState, goal: Point, now: float) -> list[tuple[float, 
     reach = 2.0 * r + 0.1
     way = (here, *state.path) if state.path else (here, goal)
     discs: list[tuple[float, float, float]] = []
-    for p in _fresh_peers(state, now):
+    for p in state.fresh:
         if p.sender.role is not Role.PURSUER:
             continue
         there = (p.pose.x_m, p.pose.y_m)
-        if ctx.me.role is Role.EVADER:
-            discs.append((*there, ctx.config.game.capture_radius_m + 0.3))
-            continue
         if math.dist(here, there) > 4.0 or safety.has_priority(ctx.me, p.sender):
             continue
         ahead = (
@@ -503,34 +746,75 @@ def _obstacles(state: AgentState, goal: Point, now: float) -> list[tuple[float, 
 
 
 def _camera_pan(state: AgentState, now: float) -> float:
-    """Pan toward the evader while pursuing, otherwise sweep ±60° with an 8 s period."""
-    pose, s = state.pose, state.sighting
-    if pose is not None and s is not None and state.phase == "pursue":
-        b = math.atan2(s.position[1] - pose.y_m, s.position[0] - pose.x_m)
+    """Pan toward the evader estimate while pursuing, otherwise sweep ±60° with an 8 s period."""
+    pose = state.pose
+    target: Point | None = None
+    if state.phase == "pursue":
+        d = state.decision
+        target = d.evader if d is not None and d.evader is not None else None
+        s = state.sighting
+        if s is not None and (target is None or now - s.stamp_s < 1.0):
+            target = s.position
+    if pose is not None and target is not None:
+        b = math.atan2(target[1] - pose.y_m, target[0] - pose.x_m)
         return max(-1.5, min(1.5, wrap_angle(b - pose.theta_rad)))
     return math.radians(60.0) * math.sin(2.0 * math.pi * now / 8.0)
 
 
 def _own_state(state: AgentState, now: float) -> RobotState:
     assert state.pose is not None
-    visited = tuple(sorted(i for i, t in state.visits.items() if now - t < REVISIT_S))
+    avoiding = state.avoidance.obstacle if state.avoidance is not None else None
     return RobotState(
-        state.ctx.me, now, state.pose, state.v_mps, state.w_radps, state.phase, state.goal, visited
+        state.ctx.me, now, state.pose, state.v_mps, state.w_radps, state.phase, state.goal, avoiding
     )
 
 
-def _viz(state: AgentState) -> tuple[VizItem, ...]:
+def _circle(centre: Point, radius_m: float, n: int = 32) -> tuple[Point, ...]:
+    return tuple(
+        (centre[0] + radius_m * math.cos(2.0 * math.pi * k / n), centre[1] + radius_m * math.sin(2.0 * math.pi * k / n))
+        for k in range(n + 1)
+    )
+
+
+def _viz(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
+    """What changed since the tick before: path, goal, the active limit cycle, the team's
+    targets and capture points; the role label every :data:`ROLE_VIZ_TICKS` ticks and (pursuers)
+    the belief map every :data:`BELIEF_VIZ_TICKS` ticks."""
     me = state.ctx.me
     base = f"world/agents/{me.role.value}{me.number}"
     items: list[VizItem] = []
-    if state.pose is not None and state.path:
-        items.append(
-            VizLines(f"{base}/path", (((state.pose.x_m, state.pose.y_m), *state.path),), (80, 160, 255))
-        )
-    if state.goal is not None:
-        items.append(VizPoints(f"{base}/goal", (state.goal,), 0.12, (255, 200, 0), (state.phase,)))
-    if state.sighting is not None and me.role is Role.PURSUER:
-        items.append(VizPoints(f"{base}/evader_estimate", (state.sighting.position,), 0.2, (255, 60, 60)))
+    pose = state.pose
+    if pose is not None and state.path is not before.path:
+        strips = (((pose.x_m, pose.y_m), *state.path),) if state.path else ()
+        items.append(VizLines(f"{base}/path", strips, (80, 160, 255)))
+    if state.goal != before.goal or state.phase != before.phase:
+        goal = (state.goal,) if state.goal is not None else ()
+        items.append(VizPoints(f"{base}/goal", goal, 0.12, (255, 200, 0), (state.phase,) * len(goal)))
+    a, d = state.avoidance, state.decision
+    if a != before.avoidance:
+        colour = (255, 120, 0) if a is not None and a.sigma > 0 else (0, 200, 120)
+        items.append(VizLines(f"{base}/limit_cycle", (_circle(a.centre, a.radius_m),) if a else (), colour))
+    if pose is not None and (state.tick % ROLE_VIZ_TICKS == 1 or a != before.avoidance):
+        role = d.roles.get(me, state.phase) if d is not None else state.phase
+        label = f"{role}, avoiding {a.obstacle or 'an obstacle'}" if a is not None else role
+        items.append(VizPoints(f"{base}/role", ((pose.x_m, pose.y_m),), 0.05, (255, 255, 255), (label,)))
+    if d is not None and d is not before.decision:
+        ids = sorted(d.targets)
+        items.append(VizPoints(f"{base}/targets", tuple(d.targets[i] for i in ids), 0.15, (255, 140, 0),
+                               tuple(f"{i} {d.roles.get(i, '')}" for i in ids)))
+        items.append(VizPoints(f"{base}/capture_points", d.slots, 0.1, (255, 0, 200)))
+        estimate = (d.evader,) if d.evader is not None else ()
+        items.append(VizPoints(f"{base}/evader_estimate", estimate, 0.2, (255, 60, 60)))
+    if state.belief is not None and state.tick % BELIEF_VIZ_TICKS == 1:
+        items.append(_belief_image(state.ctx.cells, state.belief, f"{base}/belief"))
     if state.tick == 1:
         items.append(VizText("events", f"{me} started"))
     return tuple(items)
+
+
+def _belief_image(cells: BeliefGrid, belief: Belief, path: str) -> VizGrid:
+    img = bel.as_image(cells, belief.p)
+    top = float(img.max())
+    q = np.clip(img * (255.0 / top if top > 0.0 else 0.0), 0, 255).astype(np.uint8)
+    h, w = cells.shape
+    return VizGrid(path, q.tobytes(), w, h, cells.resolution_m, cells.origin_x_m, cells.origin_y_m, top)

@@ -39,4 +39,25 @@ class VizScalar:
     value: float
 
 
-VizItem = VizPoints | VizLines | VizText | VizScalar
+@dataclass(frozen=True, slots=True)
+class VizGrid:
+    """A scalar field on a regular grid in the team frame, e.g. the evader belief.
+
+    ``pixels`` holds ``height * width`` bytes, row-major, row 0 at the lowest y: cell (row, col)
+    covers the square of side ``resolution_m`` whose lower-left corner is
+    (``origin_x_m + col * resolution_m``, ``origin_y_m + row * resolution_m``). Values are
+    0..255 on a linear scale of ``0..max_value`` (probability per cell for the belief), so
+    the item stays small, hashable and comparable.
+    """
+
+    path: str
+    pixels: bytes
+    width: int
+    height: int
+    resolution_m: float
+    origin_x_m: float
+    origin_y_m: float
+    max_value: float = 1.0
+
+
+VizItem = VizPoints | VizLines | VizText | VizScalar | VizGrid

@@ -1,0 +1,259 @@
+"""Pursuit policies on the evader belief, switchable by ``config.game.policy``.
+
+Every pursuer runs the same function on the same inputs (the shared belief and the poses the
+team published), computes every pursuer's target and takes its own row, so the team agrees
+without a leader. ``score`` below is the predicted belief summed over a small square around
+each cell (:func:`belief.smoothed`): what a pursuer standing there would look at. Every
+target that stands for the evader (q*_{k+1}, eq. 7) is the arg-max refined to sub-cell
+precision (:func:`belief.most_likely`).
+
+* ``global-max`` (Vidal et al. 2002): every pursuer heads for the arg-max of the predicted
+  belief over the whole map (the same cell for all, so the team bunches).
+* ``local-max`` (Vidal et al. 2002): each pursuer heads for the arg-max of the predicted
+  belief over its own neighbourhood, the cells within :data:`LOCAL_WINDOW_M` of path length
+  (ours: Vidal's one-step reachable set, scaled to our 0.4 m cells and half-second
+  decisions). Ties (a flat belief) go to a cell at least half the window away, most nearly
+  straight ahead (ours).
+  Both baselines use a point sensor model, as Vidal et al.'s definitions do.
+* ``improved-global-max`` (the paper, eq. 7-10): the predicted evader position
+  q*_{k+1} = arg-max of the predicted belief (eq. 7). While the evader is tracked, every pursuer
+  heads for its point of the circle C around q*_{k+1} (eq. 10), with theta* the bearing from
+  q* to that pursuer, so the straight segment to it is the shortest way into the safe region.
+  While searching, the pursuers' desired positions maximise the summed probability of eq. (8)
+  under the paper's constraint that two vehicles cannot occupy the same cell: the n_p best
+  modes of the score at least :data:`MODE_SEPARATION_M` apart, handed out greedily, best mode
+  to the nearest free pursuer (ours: the paper does not say how eq. 8 is solved).
+* ``assigned-global-max`` (ours, `algorithms.md` 1.5): the same modes while searching, and
+  n_p evenly spaced points of C while tracking (one on the side of the pursuer nearest to
+  q*), both assigned by the Hungarian method (``linear_sum_assignment``) on path length over
+  the belief cells, with a bonus for keeping the previous assignment (hysteresis).
+
+C is drawn with radius ``aim * r_s`` (aim < 1, ours) so that arriving at the point means
+d <= r_s despite estimation noise: the paper asks for "a certain location that lies in the
+safe region".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse.csgraph import dijkstra
+
+from agent.coordination import belief as bel
+from agent.coordination.belief import BeliefGrid
+from agent.coordination.pursuit import capture_point, circle_slots
+from agent.coordination.search import score, search_modes
+from agent.core.types import RobotId
+
+Point = tuple[float, float]
+
+LOCAL_WINDOW_M = 2.0
+CAPTURE_AIM = 0.75
+MASS_WEIGHT_M = 3.0
+KEEP_BONUS_M = 2.0
+SNAP_M = 1.5
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """A team decision as one pursuer computed it.
+
+    ``targets``/``roles`` hold every pursuer's destination and role (``searcher``, ``chaser``,
+    ``interceptor``); ``evader`` is q*_{k+1} while tracking; ``slots`` the points of C in use;
+    ``keys`` the assignment to remember (slot index, or the mode cell) for hysteresis;
+    ``phi_rad`` the angle of slot 0.
+    """
+
+    policy: str
+    tracking: bool
+    targets: dict[RobotId, Point]
+    roles: dict[RobotId, str]
+    evader: Point | None = None
+    slots: tuple[Point, ...] = ()
+    keys: dict[RobotId, int] | None = None
+    phi_rad: float = 0.0
+
+
+def decide(
+    policy: str,
+    bg: BeliefGrid,
+    predicted: NDArray[np.float64],
+    team: dict[RobotId, Point],
+    tracking: bool,
+    capture_radius_m: float,
+    me: RobotId,
+    previous: Decision | None = None,
+    heading_rad: float = 0.0,
+) -> Decision:
+    """Targets for the pursuers ``team`` (id -> position, m) under ``policy``.
+
+    ``predicted`` is the belief predicted to the next decision instant (eq. 4); ``tracking``
+    whether the evader was detected recently; ``heading_rad`` is ``me``'s heading (local-max's
+    tie-break). Only ``me``'s row is computed for local-max, every row for the others.
+    """
+    if policy == "global-max":
+        d = _global_max(bg, predicted, team, tracking)
+    elif policy == "local-max":
+        d = _local_max(bg, predicted, team, tracking, me, heading_rad)
+    elif policy == "improved-global-max":
+        d = _improved(bg, predicted, team, tracking, capture_radius_m)
+    elif policy == "assigned-global-max":
+        d = _assigned(bg, predicted, team, tracking, capture_radius_m, previous)
+    else:
+        raise ValueError(f"unknown pursuit policy {policy!r}")
+    if tracking or previous is None or previous.tracking:
+        return d
+    # search targets that moved less than SNAP_M stay put (ours: no dithering, fewer re-plans)
+    targets = {
+        rid: previous.targets[rid] if rid in previous.targets and math.dist(previous.targets[rid], t) < SNAP_M else t
+        for rid, t in d.targets.items()
+    }
+    return replace(d, targets=targets)
+
+
+def _role(tracking: bool) -> str:
+    return "chaser" if tracking else "searcher"
+
+
+def _global_max(
+    bg: BeliefGrid, predicted: NDArray[np.float64], team: dict[RobotId, Point], tracking: bool
+) -> Decision:
+    target = bel.most_likely(bg, predicted)
+    return Decision(
+        "global-max", tracking, dict.fromkeys(team, target), dict.fromkeys(team, _role(tracking)),
+        target if tracking else None,
+    )
+
+
+def _local_max(
+    bg: BeliefGrid,
+    predicted: NDArray[np.float64],
+    team: dict[RobotId, Point],
+    tracking: bool,
+    me: RobotId,
+    heading_rad: float,
+) -> Decision:
+    here = team[me]
+    d = np.asarray(dijkstra(bg.graph, directed=True, indices=bg.node_at(*here), limit=LOCAL_WINDOW_M))
+    window = np.flatnonzero(np.isfinite(d))
+    values = predicted[window]
+    top = float(values.max())
+    best_cells = window[values >= top * (1.0 - 1e-6)]
+    ahead = np.cos(np.arctan2(bg.node_y_m[best_cells] - here[1], bg.node_x_m[best_cells] - here[0]) - heading_rad)
+    far = np.hypot(bg.node_y_m[best_cells] - here[1], bg.node_x_m[best_cells] - here[0]) > 0.5 * LOCAL_WINDOW_M
+    best = int(best_cells[np.argmax(ahead + far)])
+    target = bg.xy(best)
+    return Decision("local-max", tracking, {me: target}, {me: _role(tracking)})
+
+
+def _improved(
+    bg: BeliefGrid,
+    predicted: NDArray[np.float64],
+    team: dict[RobotId, Point],
+    tracking: bool,
+    capture_radius_m: float,
+) -> Decision:
+    ids = sorted(team)
+    if tracking:
+        q = bel.most_likely(bg, predicted)
+        r = CAPTURE_AIM * capture_radius_m
+        targets = {rid: capture_point(q, team[rid], r) for rid in ids}
+        return Decision(
+            "improved-global-max", True, targets, dict.fromkeys(ids, "chaser"), q, tuple(targets.values())
+        )
+    found, _ = search_modes(bg, predicted, len(ids))
+    dist = bg.distances_from([team[rid] for rid in ids])
+    free = list(range(len(ids)))
+    chosen: dict[RobotId, Point] = {}
+    keys: dict[RobotId, int] = {}
+    for m in found:
+        k = min(free, key=lambda i: (dist[i, m], i))
+        free.remove(k)
+        chosen[ids[k]], keys[ids[k]] = bg.xy(m), m
+    for k in free:  # fewer modes than pursuers: the rest share the best one
+        m = found[0] if found else bg.node_at(*team[ids[k]])
+        chosen[ids[k]], keys[ids[k]] = bg.xy(m), m
+    return Decision("improved-global-max", False, chosen, dict.fromkeys(ids, "searcher"), keys=keys)
+
+
+def _assigned(
+    bg: BeliefGrid,
+    predicted: NDArray[np.float64],
+    team: dict[RobotId, Point],
+    tracking: bool,
+    capture_radius_m: float,
+    previous: Decision | None,
+) -> Decision:
+    ids = sorted(team)
+    dist = bg.distances_from([team[rid] for rid in ids])
+    keep = previous is not None and previous.policy == "assigned-global-max" and previous.tracking == tracking
+    prev_keys = previous.keys if keep and previous is not None and previous.keys is not None else {}
+    if tracking:
+        q = bel.most_likely(bg, predicted)
+        qn = bg.node_at(*q)
+        nearest = min(range(len(ids)), key=lambda i: (dist[i, qn], i))
+        px, py = team[ids[nearest]]
+        phi = math.atan2(py - q[1], px - q[0])
+        slots = circle_slots(q, CAPTURE_AIM * capture_radius_m, len(ids), phi)
+        cols = [bg.node_at(*s) for s in slots]
+        cost = dist[:, cols].copy()
+        for i, rid in enumerate(ids):
+            if rid in prev_keys:
+                cost[i, prev_keys[rid]] -= KEEP_BONUS_M
+        rows, assigned = linear_sum_assignment(_finite(cost))
+        targets = {ids[i]: slots[j] for i, j in zip(rows, assigned, strict=True)}
+        roles = {ids[i]: "chaser" if i == nearest else "interceptor" for i in rows}
+        keys = {ids[i]: int(j) for i, j in zip(rows, assigned, strict=True)}
+        return Decision("assigned-global-max", True, targets, roles, q, tuple(slots), keys, phi)
+    found, s = search_modes(bg, predicted, len(ids))
+    if not found:
+        found = [int(np.argmax(s))]
+    while len(found) < len(ids):  # fewer modes than pursuers: the best one takes the rest
+        found.append(found[0])
+    mass = np.maximum(s[found], 1e-12)
+    cost = dist[:, found] - MASS_WEIGHT_M * np.log(mass / mass.max())[None, :]
+    for i, rid in enumerate(ids):
+        if rid in prev_keys:
+            px, py = bg.xy(prev_keys[rid])
+            for j, m in enumerate(found):
+                if math.hypot(bg.node_x_m[m] - px, bg.node_y_m[m] - py) < KEEP_BONUS_M:
+                    cost[i, j] -= KEEP_BONUS_M
+    rows, assigned = linear_sum_assignment(_finite(cost))
+    targets = {ids[i]: bg.xy(found[j]) for i, j in zip(rows, assigned, strict=True)}
+    keys = {ids[i]: int(found[j]) for i, j in zip(rows, assigned, strict=True)}
+    return Decision("assigned-global-max", False, targets, dict.fromkeys(ids, "searcher"), keys=keys)
+
+
+def _finite(cost: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unreachable pairs (inf path length) cost more than any reachable one."""
+    ok = np.isfinite(cost)
+    big = (float(np.abs(cost[ok]).max()) if ok.any() else 0.0) * 10.0 + 1e6
+    return np.where(ok, cost, big)
+
+
+def follow(
+    previous: Decision,
+    bg: BeliefGrid,
+    belief: NDArray[np.float64],
+    team: dict[RobotId, Point],
+    capture_radius_m: float,
+) -> Decision:
+    """Between decisions while tracking: move the targets with the evader estimate of the
+    latest ``belief``, keeping the roles and the assignment (no path lengths needed, so it
+    runs every tick)."""
+    q = bel.most_likely(bg, belief)
+    r = CAPTURE_AIM * capture_radius_m
+    if previous.policy == "global-max":
+        return replace(previous, targets=dict.fromkeys(previous.targets, q), evader=q)
+    if previous.policy == "improved-global-max":
+        targets = {rid: capture_point(q, team.get(rid, p), r) for rid, p in previous.targets.items()}
+        return replace(previous, targets=targets, evader=q, slots=tuple(targets.values()))
+    if previous.policy == "assigned-global-max" and previous.keys is not None:
+        slots = circle_slots(q, r, len(previous.slots), previous.phi_rad)
+        targets = {rid: slots[k] for rid, k in previous.keys.items()}
+        return replace(previous, targets=targets, evader=q, slots=tuple(slots))
+    return previous
