@@ -5,8 +5,9 @@
 * Collisions: a robot whose next pose would overlap a wall (clearance below its radius) or
   another robot stays where it is with zero speed; each contact is counted once, until the
   two are 10 cm apart again.
-* Odometry: the true motion increments with multiplicative Gaussian error (0.75 % by
-  default, as MobileSim), integrated in the robot's odometric frame.
+* Odometry: the true motion increments with a multiplicative calibration error per robot
+  (uniform within ±0.75 % by default, as MobileSim) and a little per-step noise, integrated
+  in the robot's odometric frame.
 * Laser: SICK LMS-like, ``laser_beams`` beams over ``laser_fov_rad``, ray cast on the grid and
   against the other robots' discs, Gaussian range noise.
 * Camera: an evader detector with a field of view around the commanded pan, limited range and
@@ -64,6 +65,7 @@ class SimRobot:
     path_length_m: float = 0.0
     camera_pan_rad: float = 0.0
     active: bool = True
+    odom_scale: tuple[float, float] = (1.0, 1.0)
 
 
 class World:
@@ -91,8 +93,10 @@ class World:
         self._occ_flat = np.pad(self._occ, self._pad, constant_values=True).ravel()
         self._dil_flat = np.pad(dilated, self._pad, constant_values=True).ravel()
         self._padded_w = self._occ.shape[1] + 2 * self._pad
+        e = sim.odometry_error
         self.robots: dict[RobotId, SimRobot] = {
-            rid: SimRobot(rid, pose, limits.radius_m) for rid, pose in robots
+            rid: SimRobot(rid, pose, limits.radius_m, odom_scale=tuple(1.0 + rng.uniform(-e, e, 2)))
+            for rid, pose in robots
         }
         for r in self.robots.values():
             if not self._pose_free(r, r.pose):
@@ -193,6 +197,9 @@ class World:
         return self._clearance_at(pose) >= r.radius_m
 
     def _integrate_odometry(self, r: SimRobot, new: Pose2) -> None:
+        """Encoder odometry: the true increment scaled by the robot's own calibration error
+        (translation and rotation factors drawn once in [1 - e, 1 + e], as MobileSim/Stage do)
+        plus a little per-step noise (e / 4), integrated in the odometric frame."""
         old = r.pose
         dx, dy = new.x_m - old.x_m, new.y_m - old.y_m
         c, s = math.cos(old.theta_rad), math.sin(old.theta_rad)
@@ -200,8 +207,9 @@ class World:
         dth = wrap_angle(new.theta_rad - old.theta_rad)
         e = self.sim.odometry_error
         if e > 0.0 and (fwd != 0.0 or dth != 0.0):
-            k_t, k_r = 1.0 + e * self.rng.standard_normal(2)
-            fwd, side, dth = fwd * k_t, side * k_t, dth * k_r
+            n_t, n_r = 0.25 * e * self.rng.standard_normal(2)
+            fwd, side = fwd * (r.odom_scale[0] + n_t), side * (r.odom_scale[0] + n_t)
+            dth = dth * (r.odom_scale[1] + n_r)
         r.odom = r.odom.compose(Pose2(fwd, side, dth))
 
     def _pursuer_separation(self) -> float:
