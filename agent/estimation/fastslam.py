@@ -16,7 +16,7 @@ FastSLAM 2.0 rather than 1.0: with laser lines the measurement is far more preci
 odometry, so sampling from the motion model alone wastes most particles.
 
 Odometry front end (``SlamConfig.match``, on by default): each scan is first registered on
-the previous processed one (point-to-line ICP with the odometry as prior). With sparse
+the points of the last few processed scans (point-to-line ICP with the odometry as prior). With sparse
 scans and Pioneer-grade heading noise (degrees per step) a wrong wall a few degrees off is
 otherwise accepted as a match and the map bends; with registered motion the association
 gates can be tight. Set ``match=None`` for the plain odometry motion model.
@@ -40,6 +40,7 @@ from agent.estimation.scan_lines import (
     LineSet,
     MatchConfig,
     ScanRef,
+    extend_reference,
     extract_lines,
     register_scans,
     scan_points,
@@ -399,7 +400,8 @@ def slam_update(
         if ok:
             delta, cov_u = refined, matched_covariance(refined, cfg)
     out = _filter_step(state, delta, cov_u, lines, rng)
-    return replace(out, ref=scan_reference(pts, cfg.match))
+    return replace(out, ref=extend_reference(state.ref, scan_reference(pts, cfg.match), delta,
+                                             cfg.match))
 
 
 def slam_update_lines(

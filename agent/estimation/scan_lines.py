@@ -241,7 +241,7 @@ def _merge_collinear(
 
 @dataclass(frozen=True, slots=True)
 class MatchConfig:
-    """Point-to-line ICP between consecutive scans (a laser-odometry front end)."""
+    """Point-to-line ICP of a scan on the last few scans (a laser-odometry front end)."""
 
     max_iterations: int = 15
     start_pair_m: float = 0.5  # pairing distance of the first iteration ...
@@ -251,21 +251,24 @@ class MatchConfig:
     sigma_m: float = 0.02  # point-to-line noise assumed for the information matrix
     min_pairs: int = 30
     converged_m: float = 1e-4
+    window: int = 10  # register on the points of this many previous scans (a local map)
 
 
 @dataclass(frozen=True, slots=True)
 class ScanRef:
-    """Reference points (N, 2) of a scan with unit normals (N, 2), robot frame."""
+    """Reference points (N, 2) with unit normals (N, 2) in the robot frame of the latest
+    scan, and ``age`` (N,): how many scans ago each point was measured (0 = latest)."""
 
     points: NDArray[np.float64]
     normals: NDArray[np.float64]
+    age: NDArray[np.int32]
 
 
 def scan_reference(points: NDArray[np.float64], config: MatchConfig) -> ScanRef:
     """Points of one scan (beam order) with normals from their two beam neighbours; points
     whose neighbours are too far apart (edges, clutter) are left out."""
     if len(points) < 3:
-        return ScanRef(np.zeros((0, 2)), np.zeros((0, 2)))
+        return ScanRef(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int32))
     d = points[2:] - points[:-2]
     span = np.hypot(d[:, 0], d[:, 1])
     gap = np.maximum(
@@ -273,7 +276,23 @@ def scan_reference(points: NDArray[np.float64], config: MatchConfig) -> ScanRef:
     )
     ok = (gap < config.normal_gap_m) & (span > 1e-6)
     n = np.column_stack((-d[:, 1], d[:, 0]))[ok] / span[ok, None]
-    return ScanRef(points[1:-1][ok], n)
+    return ScanRef(points[1:-1][ok], n, np.zeros(int(ok.sum()), np.int32))
+
+
+def extend_reference(
+    old: ScanRef | None, new: ScanRef, motion: NDArray[np.float64], config: MatchConfig
+) -> ScanRef:
+    """A local map for registration: the last ``window`` scans' points, moved into the
+    frame of the newest scan (``motion`` is its pose in the frame of ``old``)."""
+    if old is None or config.window <= 1:
+        return new
+    keep = old.age < config.window - 1
+    c, s = math.cos(motion[2]), math.sin(motion[2])
+    rot = np.array([[c, -s], [s, c]])  # frame of the new scan -> frame of old
+    pts = (old.points[keep] - motion[:2]) @ rot
+    nrm = old.normals[keep] @ rot
+    return ScanRef(np.vstack((new.points, pts)), np.vstack((new.normals, nrm)),
+                   np.concatenate((new.age, old.age[keep] + 1)))
 
 
 def register_scans(

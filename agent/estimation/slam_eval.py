@@ -85,12 +85,20 @@ def match_stamps(
 
 def relations_error(
     stamps: NDArray[np.float64], poses: NDArray[np.float64], relations: Relations,
-    tolerance_s: float = 0.006,
+    tolerance_s: float = 0.006, distinct: bool = False,
 ) -> RelationsScore:
-    """Score poses (N, 3) at ``stamps`` (N,) against ``relations`` (see module docstring)."""
+    """Score poses (N, 3) at ``stamps`` (N,) against ``relations`` (see module docstring).
+
+    A relation is used when both its times are within ``tolerance_s`` of an estimated
+    pose. With ``distinct``, relations whose two times fall on the *same* pose are left out:
+    when a log keeps only some scans (as the GMapping-corrected Intel log does) such a
+    relation compares a real motion with zero and scores the subsampling, not the SLAM.
+    """
     i1 = match_stamps(stamps, relations.t1, tolerance_s)
     i2 = match_stamps(stamps, relations.t2, tolerance_s)
     ok = (i1 >= 0) & (i2 >= 0)
+    if distinct:
+        ok &= i1 != i2
     if not ok.any():
         raise ValueError("no relation has both timestamps among the estimated poses")
     est = relative(poses[i1[ok]], poses[i2[ok]])

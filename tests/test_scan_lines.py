@@ -1,0 +1,163 @@
+"""Line extraction (Hough + gap splitting + TLS) and scan registration on ray-cast scans."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from agent.core.types import BeamFlag, LaserScan, Pose2
+from agent.estimation.scan_lines import (
+    LineConfig,
+    MatchConfig,
+    extract_lines,
+    fit_line_tls,
+    register_scans,
+    scan_points,
+    scan_reference,
+)
+
+ROOM = np.array([  # x1 y1 x2 y2, metres: an 8 x 6 m room and a slanted board
+    [-3, -2, 5, -2], [5, -2, 5, 4], [5, 4, -3, 4], [-3, 4, -3, -2], [1.0, 1.0, 2.0, 1.5],
+], dtype=float)
+
+
+def raycast(walls: NDArray[np.float64], pose: tuple[float, float, float], *, beams: int = 361,
+            fov: float = math.pi, max_range: float = 30.0, sigma: float = 0.0,
+            rng: np.random.Generator | None = None) -> LaserScan:
+    """A SICK-like scan of wall segments from ``pose``: first hit of every beam, plus
+    Gaussian range noise; beams that hit nothing are NO_RETURN at ``max_range``."""
+    return raycast_walls(walls, pose, beams=beams, fov=fov, max_range=max_range, sigma=sigma,
+                         rng=rng)[0]
+
+
+def raycast_walls(walls: NDArray[np.float64], pose: tuple[float, float, float], *,
+                  beams: int = 361, fov: float = math.pi, max_range: float = 30.0,
+                  sigma: float = 0.0, rng: np.random.Generator | None = None
+                  ) -> tuple[LaserScan, NDArray[np.intp]]:
+    """:func:`raycast`, and the index of the wall each beam hit (-1 for none)."""
+    step = fov / (beams - 1)
+    ang = pose[2] - fov / 2 + step * np.arange(beams)
+    d = np.column_stack((np.cos(ang), np.sin(ang)))
+    w0, e = walls[:, :2], walls[:, 2:] - walls[:, :2]
+    q = w0[None] - np.array(pose[:2])[None, None]
+    den = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (q[..., 0] * e[None, :, 1] - q[..., 1] * e[None, :, 0]) / den
+        u = (q[..., 0] * d[:, None, 1] - q[..., 1] * d[:, None, 0]) / den
+    t = np.where((den != 0) & (t > 0) & (u >= 0) & (u <= 1), t, np.inf)
+    which = t.argmin(axis=1) if len(walls) else np.zeros(beams, np.intp)
+    t = t.min(axis=1) if len(walls) else np.full(beams, np.inf)
+    hit = np.isfinite(t) & (t < max_range)
+    r = np.where(hit, t, max_range)
+    if rng is not None and sigma > 0:
+        r = np.where(hit, r + sigma * rng.standard_normal(beams), r)
+    flags = np.where(hit, BeamFlag.OK, BeamFlag.NO_RETURN).astype(np.uint8)
+    return LaserScan(0.0, -fov / 2, step, r, max_range, flags), np.where(hit, which, -1)
+
+
+def true_line(wall: NDArray[np.float64], pose: tuple[float, float, float]) -> tuple[float, float]:
+    """(rho, alpha) of a wall's infinite line in the robot frame, alpha towards the wall."""
+    p0, p1 = wall[:2] - pose[:2], wall[2:] - pose[:2]
+    t = (p1 - p0) / np.linalg.norm(p1 - p0)
+    n = np.array([-t[1], t[0]])
+    rho = float(n @ p0)
+    if rho < 0:
+        n, rho = -n, -rho
+    return rho, (math.atan2(n[1], n[0]) - pose[2] + math.pi) % (2 * math.pi) - math.pi
+
+
+def angle_diff(a: float, b: float) -> float:
+    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
+@pytest.mark.parametrize("pose", [(0.5, 0.3, 0.4), (-1.0, 1.0, 2.5), (3.0, -1.0, -1.2)])
+def test_recovers_known_walls_within_1cm_and_half_degree(pose: tuple[float, float, float]) -> None:
+    rng = np.random.default_rng(7)
+    scan, which = raycast_walls(ROOM, pose, sigma=0.005, rng=rng)
+    lines = extract_lines(scan)
+    seen = [w for w in range(len(ROOM)) if np.count_nonzero(which == w) >= 20]
+    assert len(lines) == len(seen) >= 2
+    for w in seen:
+        rho, alpha = true_line(ROOM[w], pose)
+        (i,) = [i for i in range(len(lines))
+                if angle_diff(lines.alpha[i], alpha) < math.radians(5)
+                and abs(lines.rho[i] - rho) < 0.2]
+        assert abs(lines.rho[i] - rho) < 0.01
+        assert angle_diff(lines.alpha[i], alpha) < math.radians(0.5)
+        assert lines.rho[i] >= 0
+
+
+def test_splits_a_wall_at_a_wide_gap_and_keeps_endpoints() -> None:
+    walls = np.array([[-4, 2, -1, 2], [2, 2, 5, 2]], dtype=float)  # a 3 m opening
+    lines = extract_lines(raycast(walls, (0.0, 0.0, math.pi / 2), sigma=0.003,
+                                  rng=np.random.default_rng(1)))
+    assert len(lines) == 2
+    # robot faces +y, so robot x = world y (2 m ahead) and robot y = -world x
+    assert np.abs(lines.endpoints[..., 0] - 2.0).max() < 0.02
+    ends = sorted(sorted(-lines.endpoints[i, :, 1]) for i in range(2))
+    # inner ends within a beam spacing; far ends at grazing incidence within 0.1 m
+    assert ends[0] == pytest.approx([-4, -1], abs=0.1)
+    assert ends[1] == pytest.approx([2, 5], abs=0.1)
+    assert ends[0][1] == pytest.approx(-1, abs=0.03) and ends[1][0] == pytest.approx(2, abs=0.03)
+
+
+def test_merges_collinear_pieces_across_a_door() -> None:
+    walls = np.array([[-3, 2, -0.4, 2], [0.4, 2, 3, 2]], dtype=float)  # 0.8 m door
+    lines = extract_lines(raycast(walls, (0.0, 0.0, 0.0), sigma=0.003,
+                                  rng=np.random.default_rng(2)))
+    assert len(lines) == 1
+    assert lines.rho[0] == pytest.approx(2.0, abs=0.01)
+
+
+def test_tls_covariance_matches_monte_carlo() -> None:
+    rng = np.random.default_rng(3)
+    x = np.linspace(-1.0, 2.0, 60)
+    sigma = 0.01
+    fits = [fit_line_tls(np.column_stack((x, 3.0 + sigma * rng.standard_normal(60))), 1e-4)
+            for _ in range(2000)]
+    est = np.array([[f.rho, f.alpha] for f in fits])
+    emp = np.cov(est.T)
+    pred = np.mean([f.cov for f in fits], axis=0)
+    assert np.sqrt(np.diag(emp)) == pytest.approx(np.sqrt(np.diag(pred)), rel=0.1)
+    corr_emp = emp[0, 1] / math.sqrt(emp[0, 0] * emp[1, 1])
+    corr_pred = pred[0, 1] / math.sqrt(pred[0, 0] * pred[1, 1])
+    assert corr_emp == pytest.approx(corr_pred, abs=0.1)
+
+
+def test_mount_offset_moves_lines_into_the_robot_frame() -> None:
+    scan = raycast(ROOM, (0.7, 0.3, 0.0), sigma=0.0)  # the sensor is at x = 0.7
+    mounted = LaserScan(0.0, scan.angle_min_rad, scan.angle_increment_rad, scan.ranges_m,
+                        scan.max_range_m, scan.flags, Pose2(-0.2, 0.0, 0.0))
+    lines = extract_lines(mounted)
+    (front,) = [i for i in range(len(lines)) if angle_diff(lines.alpha[i], 0.0) < 0.01]
+    # the robot centre is 0.2 m ahead of the sensor, so 0.2 m closer to the wall x = 5
+    assert lines.rho[front] == pytest.approx(5.0 - 0.7 - 0.2, abs=0.005)
+
+
+def test_no_returns_and_clutter_give_no_lines() -> None:
+    empty = raycast(np.zeros((0, 4)), (0.0, 0.0, 0.0))
+    assert len(extract_lines(empty)) == 0
+    rng = np.random.default_rng(4)
+    noise = LaserScan(0.0, -math.pi / 2, math.pi / 180, rng.uniform(0.5, 6.0, 181), 30.0)
+    assert len(extract_lines(noise)) <= 1
+
+
+def test_registration_recovers_motion_from_a_poor_odometry_guess() -> None:
+    cfg = MatchConfig()
+    rng = np.random.default_rng(5)
+    a, motion = (0.0, 0.0, 0.3), np.array([0.6, 0.1, math.radians(20.0)])
+    c, s = math.cos(a[2]), math.sin(a[2])
+    b = (a[0] + c * motion[0] - s * motion[1], a[1] + s * motion[0] + c * motion[1],
+         a[2] + motion[2])
+    lc = LineConfig()
+    ref = scan_reference(scan_points(raycast(ROOM, a, sigma=0.005, rng=rng), lc), cfg)
+    pts = scan_points(raycast(ROOM, b, sigma=0.005, rng=rng), lc)
+    guess = motion + np.array([0.08, -0.05, math.radians(4.0)])
+    prior = np.diag([0.1**2, 0.1**2, math.radians(5.0) ** 2])
+    est, ok = register_scans(ref, pts, guess, prior, cfg)
+    assert ok
+    assert est[:2] == pytest.approx(motion[:2], abs=0.01)
+    assert est[2] == pytest.approx(motion[2], abs=math.radians(0.2))
