@@ -77,6 +77,11 @@ def play(setup: Setup, map_spec: str, seed: int, max_time_s: float) -> dict[str,
     return row
 
 
+def _short(map_spec: str) -> str:
+    """A table-sized map name: ``corridor``, ``AMROffice``, ``willow``."""
+    return Path(map_spec).stem.split("-")[0]
+
+
 def _setups(maps: list[str], policies: list[str], parts: set[str]) -> list[tuple[Setup, str]]:
     """Every configuration to play, with the map spec to load; the default scenario first."""
     out: list[tuple[Setup, str]] = []
@@ -88,7 +93,7 @@ def _setups(maps: list[str], policies: list[str], parts: set[str]) -> list[tuple
             for ev in EVADERS:
                 if m == "corridor" and ev == "limit-cycle" and "default" in parts:
                     continue  # the default scenario's games
-                out += [(Setup("maps", Path(m).stem, 2, ev, p), spec) for p in policies]
+                out += [(Setup("maps", _short(m), 2, ev, p), spec) for p in policies]
     if "three" in parts:
         out += [(Setup("three", "corridor", 3, "limit-cycle", p), "corridor") for p in policies]
     return out

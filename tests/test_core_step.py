@@ -11,7 +11,7 @@ from agent.config import load_config
 from agent.coordination.messages import EvaderReport, GameOver, RobotState
 from agent.coordination.policies import CAPTURE_AIM
 from agent.core.step import Inputs, build_context, initial_state, step
-from agent.core.types import Detection, DetectionSet, Odometry, Pose2, Role, RobotId
+from agent.core.types import Detection, DetectionSet, Odometry, Pose2, RobotId, Role
 from agent.maps.loader import load_map
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)

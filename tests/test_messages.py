@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from agent.coordination import messages as wire
 from agent.coordination.messages import EvaderReport, GameOver, MessageError, RobotState
-from agent.core.types import Pose2, Role, RobotId
+from agent.core.types import Pose2, RobotId, Role
 
 P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)
 SAMPLES = [

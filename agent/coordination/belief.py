@@ -42,7 +42,7 @@ from agent.maps.grid import OccupancyGrid
 CELL_M = 0.4
 PERSISTENCE_S = 2.5
 MISS_PROBABILITY = 0.1
-FALSE_ALARM_FLOOR = 1e-3
+FALSE_ALARM_FLOOR = 1e-5
 DETECTION_SIGMA_M = 0.25
 STEP_S = 0.2
 RAY_STEP_RAD = 0.05
@@ -338,10 +338,11 @@ def as_image(bg: BeliefGrid, p: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def smoothed(bg: BeliefGrid, p: NDArray[np.float64], radius_m: float) -> NDArray[np.float64]:
-    """Probability mass within a square of half-side ``radius_m`` around each cell: what a
+    """Probability mass around each cell, weighted by a Gaussian of standard deviation
+    ``radius_m / 2`` cut at ``radius_m`` (so a bump keeps its peak where its mass is): what a
     pursuer at that cell would look at, the score of the sum in eq. (8) (ours)."""
-    k = 2 * max(1, round(radius_m / bg.resolution_m)) + 1
-    img = cv2.boxFilter(as_image(bg, p), -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    half = max(1, round(radius_m / bg.resolution_m))
+    img = cv2.GaussianBlur(as_image(bg, p), (2 * half + 1, 2 * half + 1), 0.5 * half, borderType=cv2.BORDER_CONSTANT)
     return np.asarray(img.ravel()[bg.cell_of_node], dtype=np.float64)
 
 

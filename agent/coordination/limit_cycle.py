@@ -239,7 +239,8 @@ def give_way_spot(
     """Where to wait when walls leave no room for a limit cycle (ours): candidate cells (indices
     into ``nodes_x``/``nodes_y``, nearest first) within ``reach_m`` of me that lie at least
     ``clearance_m`` from the keeper and from its way (the segment to its destination, up to
-    4 m, and 3 s of its current motion)."""
+    4 m, and 3 s of its current motion), on my side of that way (never crossing in front of
+    it)."""
     near = np.flatnonzero((np.abs(nodes_x - me[0]) < reach_m) & (np.abs(nodes_y - me[1]) < reach_m))
     x, y = nodes_x[near], nodes_y[near]
     kx, ky = keeper.position
@@ -254,6 +255,10 @@ def give_way_spot(
         L2 = sx * sx + sy * sy
         t = np.clip(((x - kx) * sx + (y - ky) * sy) / L2, 0.0, 1.0) if L2 > 1e-12 else np.zeros_like(x)
         ok &= np.hypot(x - (kx + t * sx), y - (ky + t * sy)) >= clearance_m
+        if L2 > 1e-12:
+            mine = sx * (me[1] - ky) - sy * (me[0] - kx)
+            if abs(mine) > 0.1 * math.sqrt(L2):
+                ok &= (sx * (y - ky) - sy * (x - kx)) * mine > 0.0
     d = np.hypot(x - me[0], y - me[1])
     cand = near[ok]
     return [int(i) for i in cand[np.argsort(d[ok], kind="stable")]]

@@ -113,6 +113,14 @@ class PlanningGrid:
             pts[-1] = goal
         return tuple(pts)
 
+    def clearance_at(self, x_m: float, y_m: float) -> float:
+        """Distance (m) from the centre of the cell holding a point to the nearest obstacle
+        (0 off the grid)."""
+        h, w = self.shape
+        r = int((y_m - self.origin_y_m) / self.resolution_m)
+        c = int((x_m - self.origin_x_m) / self.resolution_m)
+        return float(self.clearance[r, c]) if 0 <= r < h and 0 <= c < w else 0.0
+
     def segment_clear(self, a: Point, b: Point) -> bool:
         """True when every sample (half a cell apart) along a-b lies on a traversable cell."""
         length = math.hypot(b[0] - a[0], b[1] - a[1])

@@ -46,7 +46,7 @@ from scipy.sparse.csgraph import dijkstra
 from agent.coordination import belief as bel
 from agent.coordination.belief import BeliefGrid
 from agent.coordination.pursuit import capture_point, circle_slots
-from agent.coordination.search import score, search_modes
+from agent.coordination.search import search_modes
 from agent.core.types import RobotId
 
 Point = tuple[float, float]

@@ -64,7 +64,11 @@ EVADER_CYCLE_MARGIN_M = 0.5
 STATIC_RANGE_M = 1.5
 UNMAPPED_CLEARANCE_M = 0.3
 PROBE_M = 0.6
+BLOCKED_TURN_RADPS = 0.6
+MIN_LOOKAHEAD_M = 0.3
+BODY_MARGIN_M = 0.03
 GIVE_WAY_MARGIN_M = 0.12
+GIVE_WAY_LINE_M = 0.6
 BELIEF_VIZ_TICKS = 10
 ROLE_VIZ_TICKS = 5
 STRAIGHT_M = 6.0
@@ -129,7 +133,8 @@ class AgentState:
     camera frames, folded on the next tick together with the teammates'; ``decision`` the
     last team decision of the pursuit policy; ``avoidance`` the active limit cycle, if any;
     ``published`` the state this robot last told the team (what its teammates decide from);
-    ``fresh`` the peers heard from recently (refreshed every tick).
+    ``fresh`` the peers heard from recently (refreshed every tick); ``front_clearance_m`` and
+    ``front_side`` (+1 left, -1 right) where the laser's nearest return ahead limits the way.
     """
 
     ctx: AgentContext
@@ -155,6 +160,7 @@ class AgentState:
     n_avoiding: int = 0
     avoidance: Avoidance | None = None
     front_clearance_m: float = math.inf
+    front_side: float = 0.0
     unmapped: Point | None = None
     game_over: GameOver | None = None
     camera_pan_rad: float = 0.0
@@ -270,10 +276,12 @@ def _fold_odometry(state: AgentState, odom: tuple[Odometry, ...]) -> AgentState:
 
 
 def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
-    """Free distance straight ahead: the nearest laser return inside the band the robot's
-    body sweeps when driving forward (robot radius + 5 cm each side); and the nearest return
-    within :data:`STATIC_RANGE_M` that the known map does not explain (an unmapped obstacle,
-    or a robot; :func:`_static_obstacles` drops those near known robots)."""
+    """Free distance straight ahead: how far the centre can drive straight before the body
+    (radius + :data:`BODY_MARGIN_M`) touches a laser return, plus the radius (so a return dead
+    ahead reads its own distance, and one beside the body's sweep does not stop the robot in
+    a narrow door); and the nearest return within :data:`STATIC_RANGE_M` that the known map
+    does not explain (an unmapped obstacle, or a robot; :func:`_static_obstacle` drops those
+    near known robots)."""
     if not scans:
         return state
     s = scans[-1]
@@ -285,9 +293,18 @@ def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
     x = s.mount.x_m + r * np.cos(b)
     y = s.mount.y_m + r * np.sin(b)
     radius = state.ctx.config.robot.radius_m
-    band = (x > 0.0) & (np.abs(y) < radius + 0.05)
-    state.front_clearance_m = float(x[band].min()) if band.any() else math.inf
+    body = radius + BODY_MARGIN_M
+    band = (x > 0.0) & (np.abs(y) < body)
+    travel = x[band] - np.sqrt(body * body - y[band] ** 2)
+    if len(travel):
+        k = int(np.argmin(travel))
+        state.front_clearance_m = float(travel[k]) + radius
+        state.front_side = 1.0 if y[band][k] >= 0.0 else -1.0
+    else:
+        state.front_clearance_m = math.inf
     state.unmapped = None
+    if not _uses_cycles(state.ctx):
+        return state
     # only what lies ahead within reach of a limit cycle can obstruct the way
     near = np.flatnonzero((x > 0.0) & (x < STATIC_RANGE_M) & (np.abs(y) < radius + CYCLE_MARGIN_M))
     if state.pose is not None and len(near):
@@ -303,6 +320,12 @@ def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
             k = odd[np.argmin(r[near][odd])]
             state.unmapped = (float(wx[k]), float(wy[k]))
     return state
+
+
+def _uses_cycles(ctx: AgentContext) -> bool:
+    """Whether this robot navigates with the paper's limit cycles (the evader, and pursuers
+    under the paper's policies; the baselines keep the platform's re-planning)."""
+    return ctx.me.role is Role.EVADER or ctx.config.game.policy in PAPER_NAVIGATION
 
 
 def _frame(r: EvaderReport, cells: BeliefGrid) -> Frame:
@@ -472,7 +495,7 @@ def _pursuer_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[fl
     state.phase = "pursue" if tracking else "search"
     speed = g.pursuer_speed_mps
     replan_s = 2.0 if tracking else 5.0
-    if g.policy in PAPER_NAVIGATION:
+    if _uses_cycles(ctx):
         movers = [_mover(p) for p in state.fresh if p.sender.role is Role.PURSUER]
         radius = 2.0 * ctx.config.robot.radius_m + CYCLE_MARGIN_M
         return _navigate(state, goal, now, speed, replan_s, movers, radius, yield_always=False)
@@ -563,12 +586,20 @@ def _go(
     if not path:
         state.goal, state.path, state.path_goal, state.path_stamp_s = goal, path, pgoal, stamp
         return state, (0.0, 0.0)
-    closest, k = carrot_index(path, pose, ctx.follower.lookahead_m)
+    # look ahead no farther than the walls are away, so the carrot never cuts a corner of a
+    # narrow passage
+    lookahead = min(ctx.follower.lookahead_m, max(MIN_LOOKAHEAD_M, planner.clearance_at(*here)))
+    closest, k = carrot_index(path, pose, lookahead)
     target = path[k]
-    # drop the points already passed, keeping the closest (the follower's work stays small)
-    path = path[closest:]
+    if closest:  # drop the points already passed (the follower's work stays small)
+        path = path[closest:]
     state.goal, state.path, state.path_goal, state.path_stamp_s = goal, path, pgoal, stamp
-    return state, drive_to(pose, target, speed, ctx.config.robot.max_w_radps, ctx.follower, stop_at_m)
+    v, w = drive_to(pose, target, speed, ctx.config.robot.max_w_radps, ctx.follower, stop_at_m)
+    if v > 0.0 and state.front_clearance_m < safety.STOP_CLEARANCE_M + 0.05:
+        # blocked ahead (a corner of a narrow passage): turn away from the return on the spot
+        # instead of pushing on; the follower turns back toward the way once it is clear
+        v, w = 0.0, -BLOCKED_TURN_RADPS * state.front_side
+    return state, (v, w)
 
 
 def _way_ahead(state: AgentState, here: Point, distance_m: float) -> Point:
@@ -607,7 +638,14 @@ def _navigate(
     ctx, pose = state.ctx, state.pose
     assert pose is not None
     here = (pose.x_m, pose.y_m)
-    discs = [(*m.position, radius_m) for m in movers if math.dist(here, m.position) < 5.0] if yield_always else []
+    if yield_always:
+        discs = [(*m.position, radius_m) for m in movers if math.dist(here, m.position) < 5.0]
+    else:  # plan round the robots standing aside for me (giving way, they are static obstacles)
+        wide = 2.0 * ctx.config.robot.radius_m + GIVE_WAY_MARGIN_M
+        discs = [
+            (*m.position, wide) for m in movers
+            if m.avoiding == ctx.me and math.hypot(*m.velocity) < 0.05 and math.dist(here, m.position) < 3.0
+        ]
     way = _way_ahead(state, here, 2.0) if state.path else goal
     dx, dy = way[0] - here[0], way[1] - here[1]
     norm = math.hypot(dx, dy)
@@ -672,8 +710,7 @@ def _give_way(state: AgentState, keeper: Mover, speed: float) -> tuple[AgentStat
     spot = a.spot
     if spot is None:
         spot = here
-        clear = 2.0 * ctx.config.robot.radius_m + GIVE_WAY_MARGIN_M
-        for i in limit_cycle.give_way_spot(planner.node_x_m, planner.node_y_m, here, keeper, clear)[:20]:
+        for i in limit_cycle.give_way_spot(planner.node_x_m, planner.node_y_m, here, keeper, GIVE_WAY_LINE_M)[:20]:
             p = (float(planner.node_x_m[i]), float(planner.node_y_m[i]))
             if planner.segment_clear(here, p):
                 spot = p

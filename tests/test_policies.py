@@ -1,0 +1,204 @@
+"""Pursuit policies pick their documented targets; evasion policies behave as documented."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.config import load_config
+from agent.coordination import belief as bel
+from agent.coordination import evasion, policies
+from agent.coordination.messages import RobotState
+from agent.coordination.navigation import build_planning_grid
+from agent.coordination.policies import CAPTURE_AIM
+from agent.core.step import Inputs, build_context, initial_state, step
+from agent.core.types import Odometry, Pose2, RobotId, Role
+from agent.maps.grid import OCCUPIED, OccupancyGrid
+
+P1, P2, P3, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.PURSUER, 3), RobotId(Role.EVADER, 0)
+R_S = 0.8
+
+
+def room(w_m: float = 12.0, h_m: float = 6.0, wall_x_m: float | None = None) -> OccupancyGrid:
+    """A walled w x h m room (0.05 m cells, origin at 0), optionally split by a wall at x with
+    a 1 m door at its top."""
+    res = 0.05
+    data = np.zeros((round(h_m / res), round(w_m / res)), dtype=np.int8)
+    data[[0, -1], :] = OCCUPIED
+    data[:, [0, -1]] = OCCUPIED
+    if wall_x_m is not None:
+        c = round(wall_x_m / res)
+        data[: round((h_m - 1.5) / res), c] = OCCUPIED
+    return OccupancyGrid(data, res, 0.0, 0.0)
+
+
+GRID = room()
+PLANNER = build_planning_grid(GRID, 0.26, 0.12, 0.2, seeds=[(6.0, 3.0)])
+CELLS = bel.build_belief_grid(GRID, PLANNER, 0.4)
+
+
+def bumps(*spec: tuple[float, float, float]) -> np.ndarray:
+    """A belief made of point masses (x, y, mass) on top of a tiny uniform floor."""
+    p = np.full(CELLS.n_nodes, 1e-9)
+    for x, y, m in spec:
+        p[CELLS.node_at(x, y)] += m
+    return p / p.sum()
+
+
+A, B = (2.2, 3.0), (9.8, 3.0)
+TWO = bumps((*A, 0.6), (*B, 0.4))
+
+
+def near(p: tuple[float, float], q: tuple[float, float], tol: float = 0.3) -> bool:
+    return math.dist(p, q) < tol
+
+
+def test_global_max_sends_everyone_to_the_maximum() -> None:
+    team = {P1: (5.0, 3.0), P2: (9.0, 3.0)}
+    d = policies.decide("global-max", CELLS, TWO, team, False, R_S, P2)
+    assert near(d.targets[P1], A) and near(d.targets[P2], A)
+
+
+def test_local_max_climbs_the_local_neighbourhood() -> None:
+    """A pursuer 1 m from the smaller bump goes there, not to the global maximum."""
+    d = policies.decide("local-max", CELLS, TWO, {P1: (8.8, 3.0), P2: (5.0, 3.0)}, False, R_S, P1)
+    assert near(d.targets[P1], B) and set(d.targets) == {P1}
+
+
+def test_local_max_breaks_ties_straight_ahead() -> None:
+    """On a flat belief, local-max goes on in the direction it faces."""
+    flat = bel.uniform(CELLS).p
+    d = policies.decide("local-max", CELLS, flat, {P1: (6.0, 3.0)}, False, R_S, P1, heading_rad=0.0)
+    tx, ty = d.targets[P1]
+    assert tx > 6.9 and abs(ty - 3.0) < 0.8
+
+
+def test_improved_global_max_search_spreads_over_modes() -> None:
+    """Eq. (8): two pursuers take the two modes, the best one going to the nearer pursuer."""
+    team = {P1: (10.5, 3.0), P2: (1.5, 3.0)}
+    d = policies.decide("improved-global-max", CELLS, TWO, team, False, R_S, P1)
+    assert near(d.targets[P2], A) and near(d.targets[P1], B)
+    assert d.roles == {P1: "searcher", P2: "searcher"}
+
+
+def test_improved_global_max_tracking_targets_capture_points() -> None:
+    """Eq. (7), (10): each pursuer heads for the point of C around q* facing it."""
+    e = (6.0, 3.0)
+    p = bel.observe_detection(CELLS, bel.uniform(CELLS).p, e, (0.0025, 0.0, 0.0, 0.0025))
+    team = {P1: (2.0, 3.0), P2: (6.0, 5.5)}
+    d = policies.decide("improved-global-max", CELLS, p, team, True, R_S, P1)
+    r = CAPTURE_AIM * R_S
+    assert d.evader is not None and near(d.evader, e, 0.1)
+    assert near(d.targets[P1], (e[0] - r, e[1]), 0.12) and near(d.targets[P2], (e[0], e[1] + r), 0.12)
+    assert r < R_S
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_assigned_global_max_gives_distinct_slots_on_c(n: int) -> None:
+    """Hungarian assignment: distinct, evenly spaced points of C; the pursuer nearest the
+    evader keeps the slot on its own side; every pursuer computes the same assignment."""
+    e = (6.0, 3.0)
+    p = bel.observe_detection(CELLS, bel.uniform(CELLS).p, e, (0.0025, 0.0, 0.0, 0.0025))
+    team = dict(list({P1: (3.0, 3.0), P2: (9.5, 4.0), P3: (6.0, 0.8)}.items())[:n])
+    decisions = [policies.decide("assigned-global-max", CELLS, p, team, True, R_S, me) for me in team]
+    d = decisions[0]
+    assert all(x.targets == d.targets for x in decisions)
+    targets = list(d.targets.values())
+    assert len({(round(x, 3), round(y, 3)) for x, y in targets}) == n
+    r = CAPTURE_AIM * R_S
+    assert all(math.dist(t, d.evader) == pytest.approx(r, abs=1e-9) for t in targets)  # type: ignore[arg-type]
+    angles = sorted(math.atan2(t[1] - d.evader[1], t[0] - d.evader[0]) for t in targets)  # type: ignore[index]
+    gaps = np.diff(angles + [angles[0] + 2 * math.pi])
+    assert np.allclose(gaps, 2 * math.pi / n)
+    nearest = min(team, key=lambda rid: math.dist(team[rid], e))
+    assert d.roles[nearest] == "chaser"
+    assert math.dist(d.targets[nearest], team[nearest]) < math.dist(e, team[nearest])
+
+
+def test_assigned_global_max_search_distinct_modes() -> None:
+    """While searching, three pursuers get three distinct modes (Hungarian on path length)."""
+    p = bumps((*A, 0.4), (*B, 0.35), (6.0, 5.0, 0.25))
+    team = {P1: (10.5, 3.0), P2: (1.5, 3.0), P3: (6.0, 1.0)}
+    d = policies.decide("assigned-global-max", CELLS, p, team, False, R_S, P3)
+    assert near(d.targets[P2], A) and near(d.targets[P1], B) and near(d.targets[P3], (6.0, 5.0))
+
+
+def test_follow_moves_the_targets_with_the_evader() -> None:
+    """Between decisions the capture points follow the evader estimate, roles unchanged."""
+    team = {P1: (2.0, 3.0), P2: (10.0, 3.0)}
+    p0 = bel.observe_detection(CELLS, bel.uniform(CELLS).p, (6.0, 3.0), None)
+    d = policies.decide("assigned-global-max", CELLS, p0, team, True, R_S, P1)
+    p1 = bel.observe_detection(CELLS, bel.uniform(CELLS).p, (7.0, 3.5), None)
+    f = policies.follow(d, CELLS, p1, team, R_S)
+    assert f.roles == d.roles and f.keys == d.keys
+    assert f.evader is not None and near(f.evader, (7.0, 3.5), 0.15)
+    assert all(math.dist(t, f.evader) == pytest.approx(CAPTURE_AIM * R_S) for t in f.targets.values())
+
+
+# ---------------------------------------------------------------- evasion
+
+SPLIT = room(12.0, 6.0, wall_x_m=6.0)
+SPLIT_PLANNER = build_planning_grid(SPLIT, 0.26, 0.12, 0.2, seeds=[(3.0, 3.0)])
+SPLIT_CELLS = bel.build_belief_grid(SPLIT, SPLIT_PLANNER, 0.4)
+
+
+def test_flee_and_hide_targets_run_away_from_the_pursuers() -> None:
+    """Flee: a cell the evader reaches first, far from the pursuer; hide: the farthest cell."""
+    me, hunter = (4.0, 3.0), (1.0, 3.0)
+    flee = evasion.flee_target(SPLIT_CELLS, me, [hunter], 0.8)
+    hide = evasion.hide_target(SPLIT_CELLS, me, [hunter])
+    d = SPLIT_CELLS.distances_from([me, hunter])
+    for t in (flee, hide):
+        n = SPLIT_CELLS.node_at(*t)
+        assert d[1, n] > d[0, n] + 3.0  # beyond the evader, seen from the pursuer
+    assert hide[0] > 9.0  # the far room's far side
+
+
+def test_smart_target_is_out_of_every_pursuers_sight() -> None:
+    """The smart evader's destination is unseen by the pursuers (all-round, worst case)."""
+    me, hunters = (8.0, 3.0), [(9.0, 1.0), (4.0, 5.0)]
+    t = evasion.smart_target(SPLIT_CELLS, me, hunters, 0.8, 8.0)
+    seen = evasion.seen_by(SPLIT_CELLS, hunters, 8.0)
+    assert not seen[SPLIT_CELLS.node_at(*t)]
+    assert seen.any() and not seen.all()
+
+
+def evader_state(policy: str):  # type: ignore[no-untyped-def]
+    cfg = load_config(None, game={"evader_policy": policy, "map": "corridor"})
+    from agent.maps.loader import load_map
+
+    grid = load_map("corridor")
+    return initial_state(build_context(E0, cfg, grid, Pose2(20.0, 11.0, 0.0), seed=5))
+
+
+def odo(t: float, x: float, y: float) -> Odometry:
+    return Odometry(t, Pose2(0.0, 0.0, 0.0), 0.0, 0.0, truth=Pose2(x, y, 0.0))
+
+
+def test_static_evader_stays_put() -> None:
+    s = evader_state("static")
+    hunter = RobotState(P1, 0.1, Pose2(19.0, 11.0, 0.0), 0.5, 0.0, "pursue")
+    s, out = step(s, Inputs(odometry=(odo(0.1, 20.0, 11.0),), messages=(hunter,)), 0.1)
+    assert out.command == (0.0, 0.0) and s.phase == "idle"
+
+
+def test_random_evader_wanders_reproducibly_ignoring_pursuers() -> None:
+    a, b = evader_state("random"), evader_state("random")
+    far = RobotState(P1, 0.1, Pose2(2.0, 7.0, 0.0), 0.0, 0.0, "search")
+    near_ = RobotState(P1, 0.1, Pose2(18.5, 11.0, 0.0), 0.5, 0.0, "pursue")
+    a, _ = step(a, Inputs(odometry=(odo(0.1, 20.0, 11.0),), messages=(far,)), 0.1)
+    b, _ = step(b, Inputs(odometry=(odo(0.1, 20.0, 11.0),), messages=(near_,)), 0.1)
+    assert a.phase == b.phase == "wander" and a.goal == b.goal is not None
+
+
+def test_limit_cycle_evader_hides_then_flees_in_danger() -> None:
+    """Outside the danger distance it heads for the farthest free space; inside, it flees."""
+    s = evader_state("limit-cycle")
+    far = RobotState(P1, 0.1, Pose2(2.0, 7.0, 0.0), 0.0, 0.0, "search")
+    s, _ = step(s, Inputs(odometry=(odo(0.1, 20.0, 11.0),), messages=(far,)), 0.1)
+    assert s.phase == "hide" and s.goal is not None and math.dist(s.goal, (2.0, 7.0)) > 15.0
+    near_ = RobotState(P1, 0.2, Pose2(18.0, 11.0, 0.0), 0.5, 0.0, "pursue")
+    s, _ = step(s, Inputs(odometry=(odo(0.2, 20.0, 11.0),), messages=(near_,)), 0.2)
+    assert s.phase == "flee" and s.goal is not None and s.goal[0] > 20.0
