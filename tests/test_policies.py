@@ -157,12 +157,13 @@ def test_flee_and_hide_targets_run_away_from_the_pursuers() -> None:
 
 
 def test_smart_target_is_out_of_every_pursuers_sight() -> None:
-    """The smart evader's destination is unseen by the pursuers (all-round, worst case)."""
-    me, hunters = (8.0, 3.0), [(9.0, 1.0), (4.0, 5.0)]
+    """The smart evader's destination is unseen by the pursuers (all-round, worst case): in
+    the other room, behind the wall, out of sight of its door."""
+    me, hunters = (8.0, 3.0), [(9.0, 1.0), (10.5, 5.0)]
     t = evasion.smart_target(SPLIT_CELLS, me, hunters, 0.8, 8.0)
     seen = evasion.seen_by(SPLIT_CELLS, hunters, 8.0)
-    assert not seen[SPLIT_CELLS.node_at(*t)]
-    assert seen.any() and not seen.all()
+    assert not seen[SPLIT_CELLS.node_at(*t)] and t[0] < 6.0
+    assert seen[SPLIT_CELLS.node_at(9.0, 3.0)] and not seen.all()
 
 
 def evader_state(policy: str):  # type: ignore[no-untyped-def]

@@ -45,7 +45,8 @@ MISS_PROBABILITY = 0.1
 FALSE_ALARM_FLOOR = 1e-5
 DETECTION_SIGMA_M = 0.25
 STEP_S = 0.2
-RAY_STEP_RAD = 0.05
+RAY_STEP_RAD = 0.06
+RAY_SAMPLE = 1.5  # occlusion cells between samples: walls are at least 2 cells thick across
 OCCLUSION_M = 0.1
 MAX_RANGE_M = 12.0
 _W_FULL = 6.0  # 4 lateral (1) + 4 diagonal (1/2) neighbour weights
@@ -213,7 +214,7 @@ def footprint(
 ) -> NDArray[np.int64]:
     """Free cells a camera at (x, y) looking along ``heading_rad`` sees within ``fov_rad`` and
     ``range_m`` (at most :data:`MAX_RANGE_M`): rays every :data:`RAY_STEP_RAD`, sampled every
-    occlusion cell up to the first wall; a cell is seen when a visible sample falls where a
+    :data:`RAY_SAMPLE` occlusion cells up to the first wall; a cell is seen when a visible sample falls where a
     robot's centre can be in it (one of its reachable planning cells), so a wall inside a
     cell never lets the far side count as seen."""
     fov = min(fov_rad, 2.0 * math.pi)
@@ -221,7 +222,7 @@ def footprint(
     n_rays = max(2, math.ceil(fov / RAY_STEP_RAD) + 1)
     ang = np.linspace(heading_rad - 0.5 * fov, heading_rad + 0.5 * fov, n_rays)
     res = bg.occlusion_res_m
-    k = np.arange(1, int(range_m / res) + 1, dtype=np.float64)
+    k = np.arange(1, int(range_m / (RAY_SAMPLE * res)) + 1, dtype=np.float64) * RAY_SAMPLE
     hh, ww = bg.occlusion.shape
     pad = bg.occlusion_pad
     ox = min(max((x_m - bg.origin_x_m) / res, 0.0), ww - 2 * pad - 1) + pad

@@ -131,7 +131,8 @@ class AgentState:
     replaces (never mutates) the dicts, tuples and arrays inside.
     ``belief`` is the team's evader belief (pursuers only); ``pending`` this pursuer's own
     camera frames, folded on the next tick together with the teammates'; ``decision`` the
-    last team decision of the pursuit policy; ``avoidance`` the active limit cycle, if any;
+    last team decision of the pursuit policy (made at ``decided_s``, its targets last moved
+    with the belief of ``decision_stamp_s``); ``avoidance`` the active limit cycle, if any;
     ``published`` the state this robot last told the team (what its teammates decide from);
     ``fresh`` the peers heard from recently (refreshed every tick); ``front_clearance_m`` and
     ``front_side`` (+1 left, -1 right) where the laser's nearest return ahead limits the way.
@@ -152,6 +153,7 @@ class AgentState:
     pending: tuple[Frame, ...] = ()
     decision: Decision | None = None
     decided_s: float = -math.inf
+    decision_stamp_s: float = -math.inf
     goal: Point | None = None
     goal_s: float = -math.inf
     path: tuple[Point, ...] = ()
@@ -280,8 +282,8 @@ def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
     (radius + :data:`BODY_MARGIN_M`) touches a laser return, plus the radius (so a return dead
     ahead reads its own distance, and one beside the body's sweep does not stop the robot in
     a narrow door); and the nearest return within :data:`STATIC_RANGE_M` that the known map
-    does not explain (an unmapped obstacle, or a robot; :func:`_static_obstacle` drops those
-    near known robots)."""
+    does not explain (pursuers under the paper's policies: an unmapped obstacle, or a robot;
+    :func:`_static_obstacle` drops those near known robots)."""
     if not scans:
         return state
     s = scans[-1]
@@ -303,8 +305,8 @@ def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
     else:
         state.front_clearance_m = math.inf
     state.unmapped = None
-    if not _uses_cycles(state.ctx):
-        return state
+    if state.ctx.me.role is not Role.PURSUER or not _uses_cycles(state.ctx):
+        return state  # only the paper's pursuers go round static obstacles on limit cycles
     # only what lies ahead within reach of a limit cycle can obstruct the way
     near = np.flatnonzero((x > 0.0) & (x < STATIC_RANGE_M) & (np.abs(y) < radius + CYCLE_MARGIN_M))
     if state.pose is not None and len(near):
@@ -486,10 +488,12 @@ def _pursuer_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[fl
             g.policy, ctx.cells, predicted, team, tracking, g.capture_radius_m, ctx.me, prev, pose.theta_rad
         )
         state.decided_s = now
-    elif tracking:
-        # the symmetric random walk does not move the belief's mode: q* from the posterior
+    elif tracking and belief.stamp_s != state.decision_stamp_s:
+        # a new camera frame: the symmetric random walk does not move the belief's mode, so
+        # q* comes from the posterior
         assert prev is not None
         state.decision = policies.follow(prev, ctx.cells, belief.p, team, g.capture_radius_m)
+    state.decision_stamp_s = belief.stamp_s
     assert state.decision is not None
     goal = state.decision.targets[ctx.me]
     state.phase = "pursue" if tracking else "search"
@@ -815,8 +819,9 @@ def _circle(centre: Point, radius_m: float, n: int = 32) -> tuple[Point, ...]:
 
 def _viz(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
     """What changed since the tick before: path, goal, the active limit cycle, the team's
-    targets and capture points; the role label every :data:`ROLE_VIZ_TICKS` ticks and (pursuers)
-    the belief map every :data:`BELIEF_VIZ_TICKS` ticks."""
+    targets and capture points (on a new decision, else at most every :data:`ROLE_VIZ_TICKS`
+    ticks); the role label every :data:`ROLE_VIZ_TICKS` ticks and (pursuers) the belief map
+    every :data:`BELIEF_VIZ_TICKS` ticks."""
     me = state.ctx.me
     base = f"world/agents/{me.role.value}{me.number}"
     items: list[VizItem] = []
@@ -835,7 +840,7 @@ def _viz(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
         role = d.roles.get(me, state.phase) if d is not None else state.phase
         label = f"{role}, avoiding {a.obstacle or 'an obstacle'}" if a is not None else role
         items.append(VizPoints(f"{base}/role", ((pose.x_m, pose.y_m),), 0.05, (255, 255, 255), (label,)))
-    if d is not None and d is not before.decision:
+    if d is not None and d is not before.decision and (state.decided_s != before.decided_s or state.tick % ROLE_VIZ_TICKS == 1):
         ids = sorted(d.targets)
         items.append(VizPoints(f"{base}/targets", tuple(d.targets[i] for i in ids), 0.15, (255, 140, 0),
                                tuple(f"{i} {d.roles.get(i, '')}" for i in ids)))
