@@ -193,6 +193,7 @@ class WorldServer:
             "phases": {str(k): v for k, v in self.referee.phases.items()},
             "dist": {str(k): round(v, 2) for k, v in w.evader_distances().items()},
             "active": [str(r) for r, s in w.robots.items() if s.active],
+            "path_m": {str(r): round(s.path_length_m, 2) for r, s in w.robots.items()},
             "over": self.referee.over is not None,
             "result": result.to_json() if result else None,
         }

@@ -151,12 +151,14 @@ def test_killing_a_pursuer_mid_game(tmp_path: Path) -> None:
         assert statuses, "the world never reported status"
         procs["pursuer2"].send_signal(signal.SIGKILL)
         killed = time.monotonic()
+        at_kill = float(statuses[-1]["path_m"]["pursuer/1"])  # type: ignore[index]
         assert procs["world"].wait(timeout=150) in (0, 1)
         assert noticed and noticed[0] - killed < 1.0
         after = [s for s in statuses if "pursuer/2" not in s["active"]]  # type: ignore[operator]
         assert after, "the world never took the dead pursuer out"
         r = json.loads(out.read_text())
-        assert r["path_length_m"]["pursuer/1"] > 10.0
+        # pursuer 1 kept playing: it drove on after the kill (or captured the evader)
+        assert r["captured_by"] == "pursuer/1" or r["path_length_m"]["pursuer/1"] > at_kill + 3.0
     finally:
         sub.undeclare()
         session.close()
