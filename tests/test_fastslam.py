@@ -6,6 +6,7 @@ import itertools
 import math
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,8 +34,11 @@ from agent.estimation.fastslam import (
     slam_update_lines,
     wrap,
 )
+from agent.estimation.occupancy import GridConfig, build_grid, grid_image, to_occupancy_grid
 from agent.estimation.scan_lines import LineSet
 from agent.estimation.slam_eval import ate, relative
+from agent.maps.grid import FREE, OCCUPIED, UNKNOWN
+from agent.maps.ros import load_ros_map, save_ros_map
 
 
 def numeric_jacobian(f: Callable[[NDArray[np.float64]], NDArray[np.float64]],
@@ -291,3 +295,35 @@ def test_motion_covariance_grows_with_the_step() -> None:
     small = motion_covariance(np.array([0.1, 0.0, 0.0]), cfg)
     big = motion_covariance(np.array([1.0, 0.0, 0.5]), cfg)
     assert np.all(np.diag(big) > np.diag(small))
+
+
+# --------------------------------------------------------------------- occupancy grid
+
+
+def test_occupancy_grid_marks_walls_and_free_space_in_grid_orientation(tmp_path: Path) -> None:
+    poses = np.array([[2.0, 2.0, 0.0], [4.0, 2.0, 1.5], [12.0, 7.5, -1.6]])
+    scans = [raycast(ROOM_T, tuple(p), beams=361) for p in poses]
+    grid = build_grid(scans, poses, GridConfig(resolution_m=0.05))
+    occ = to_occupancy_grid(grid)
+    ends, mids = [], []
+    for p, scan in zip(poses, scans, strict=True):
+        b = p[2] + scan.bearings_rad
+        d = np.column_stack((np.cos(b), np.sin(b)))
+        ends.append(p[:2] + scan.ranges_m[:, None] * d)
+        mids.append(p[:2] + 0.5 * scan.ranges_m[:, None] * d)
+    r, c = occ.to_cell(*np.vstack(ends).T)
+    assert np.mean(occ.data[r, c] == OCCUPIED) > 0.9  # a few ends share a cell with a pass
+    r, c = occ.to_cell(*np.vstack(mids).T)
+    assert np.all(occ.data[r, c] == FREE)
+    r, c = occ.to_cell(np.array([7.0]), np.array([4.5]))  # inside the block: never seen
+    assert occ.data[r, c].tolist() == [UNKNOWN]
+    # row 0 is the bottom (y = origin): the floor wall y = 0 is near row 0, not the top
+    r, _ = occ.to_cell(np.array([2.0]), np.array([0.0]))
+    assert occ.data[r[0], :].max() == OCCUPIED and r[0] < occ.shape[0] // 2
+    yaml = save_ros_map(occ, tmp_path / "m.yaml")
+    back = load_ros_map(yaml)
+    assert np.array_equal(back.data, occ.data)
+    assert (back.origin_x_m, back.origin_y_m) == pytest.approx((occ.origin_x_m, occ.origin_y_m))
+    img = grid_image(grid)  # image row 0 is the top of the map
+    assert img.shape == grid.logodds.shape
+    assert img[-1 - r[0]].min() < 100 and img[0].mean() == pytest.approx(127.5, abs=1)

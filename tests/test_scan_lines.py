@@ -157,7 +157,20 @@ def test_registration_recovers_motion_from_a_poor_odometry_guess() -> None:
     pts = scan_points(raycast(ROOM, b, sigma=0.005, rng=rng), lc)
     guess = motion + np.array([0.08, -0.05, math.radians(4.0)])
     prior = np.diag([0.1**2, 0.1**2, math.radians(5.0) ** 2])
-    est, ok = register_scans(ref, pts, guess, prior, cfg)
-    assert ok
+    est, info = register_scans(ref, pts, guess, prior, cfg)
+    assert info is not None and np.all(np.linalg.eigvalsh(info) > 0)
     assert est[:2] == pytest.approx(motion[:2], abs=0.01)
     assert est[2] == pytest.approx(motion[2], abs=math.radians(0.2))
+
+
+def test_registration_information_is_small_along_a_corridor() -> None:
+    corridor = np.array([[-20, 1, 20, 1], [-20, -1, 20, -1]], dtype=float)
+    cfg, lc = MatchConfig(), LineConfig()
+    ref = scan_reference(scan_points(raycast(corridor, (0.0, 0.0, 0.0)), lc), cfg)
+    pts = scan_points(raycast(corridor, (0.5, 0.0, 0.0)), lc)
+    prior = np.diag([0.05**2, 0.05**2, math.radians(2.0) ** 2])
+    est, info = register_scans(ref, pts, np.array([0.45, 0.02, 0.01]), prior, cfg)
+    assert info is not None
+    assert est[1] == pytest.approx(0.0, abs=0.003) and est[2] == pytest.approx(0.0, abs=1e-3)
+    assert info[0, 0] < 1e-3 * info[1, 1]  # x (along the corridor) is not observed
+    assert est[0] == pytest.approx(0.45, abs=0.01)  # so the odometry prior keeps it

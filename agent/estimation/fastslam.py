@@ -65,7 +65,7 @@ class SlamConfig:
     sigma_trans_floor_m: float = 0.002
     sigma_rot_floor_rad: float = math.radians(0.2)
     match: MatchConfig | None = field(default_factory=MatchConfig)  # None: odometry only
-    match_sigma_m: float = 0.01  # noise of a registered motion ...
+    match_sigma_m: float = 0.01  # noise floor of a registered motion ...
     match_sigma_per_m: float = 0.01
     match_sigma_rad: float = math.radians(0.3)
     match_sigma_per_rad: float = 0.01  # ... per radian turned
@@ -76,6 +76,7 @@ class SlamConfig:
     coarse_gate_rho_m: float = 1.5  # cheap pre-gates before the Mahalanobis test
     coarse_gate_alpha_rad: float = math.radians(25.0)
     new_landmark_mahal2: float = 9.21  # chi² (2 dof, 99 %): above it for all, a new landmark
+    new_landmark_cov_scale: float = 4.0
     overlap_gap_m: float = 2.0  # an observed segment must come this close to the landmark's
     min_hits: int = 2  # landmarks seen fewer times than this ...
     tentative_steps: int = 5  # ... this many updates after creation are deleted (clutter)
@@ -384,8 +385,8 @@ def slam_update(
 ) -> SlamState:
     """One filter step from an odometry increment (robot frame of the previous call) and a
     scan. Lines are extracted with ``config.lines``; with ``config.match`` set, the
-    odometry is first refined by registering the scan on the last processed one, and the
-    motion noise becomes the (much smaller) registration noise."""
+    odometry is first refined by registering the scan on the points of the last processed
+    scans, and the motion noise becomes the (much smaller) registration noise."""
     cfg = state.config
     lines = extract_lines(scan, cfg.lines)
     if cfg.match is None:
@@ -396,8 +397,11 @@ def slam_update(
     pts = scan_points(scan, cfg.lines)
     cov_u = motion_covariance(delta, cfg)
     if state.ref is not None:
-        refined, ok = register_scans(state.ref, pts, delta, cov_u, cfg.match)
-        if ok:
+        refined, info = register_scans(state.ref, pts, delta, cov_u, cfg.match)
+        if info is not None:
+            # a fixed registration noise: using the scan's information instead (odometry
+            # noise along corridors) spreads the particles where lines cannot pull them
+            # back, and scored worse on the Intel log
             delta, cov_u = refined, matched_covariance(refined, cfg)
     out = _filter_step(state, delta, cov_u, lines, rng)
     return replace(out, ref=extend_reference(state.ref, scan_reference(pts, cfg.match), delta,
@@ -472,7 +476,10 @@ def _filter_step(
                                   rng.standard_normal((p, 3)))
     poses[:, 2] = wrap(poses[:, 2])
     _, rdet = _inv2(r)
-    ll_new = -0.5 * cfg.new_landmark_mahal2 - _LOG_2PI - 0.5 * np.log(rdet)  # (Z,)
+    # an unmatched observation weighs as a match at the gate would, with a typical
+    # innovation covariance of new_landmark_cov_scale * R
+    ll_new = (-0.5 * cfg.new_landmark_mahal2 - _LOG_2PI
+              - 0.5 * np.log(rdet * cfg.new_landmark_cov_scale**2))  # (Z,)
     inc = prop.log_lik + (ll_new[None, :] * ~weighted).sum(axis=1)
 
     out = _update_landmarks(state, poses, assoc, z, r, lines.endpoints)

@@ -32,8 +32,8 @@ class GridConfig:
     l_free: float = -0.4  # added to a cell a beam crossed (p ≈ 0.4)
     l_min: float = -4.0  # clamps keep the map able to change when the world does
     l_max: float = 4.0
-    occupied_above: float = 0.85  # log-odds thresholds for the exported trinary grid
-    free_below: float = -0.4
+    occupied_above: float = 0.5  # log-odds thresholds for the exported trinary grid:
+    free_below: float = -0.3  # one hit, or one pass of a beam, decides a fresh cell
     max_range_m: float = 20.0  # returns beyond are not trusted as hits
     free_range_m: float = 8.0  # free space cleared along no-return beams
     margin_m: float = 5.0  # extra room added when the grid grows

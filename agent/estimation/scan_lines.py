@@ -10,6 +10,7 @@ is much finer than the accumulator.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -28,7 +29,8 @@ class LineConfig:
     max_range_m: float = 20.0  # beams further away are too sparse and noisy for lines
     rho_step_m: float = 0.03
     theta_step_rad: float = math.radians(1.0)
-    max_candidates: int = 60  # Hough peaks examined, strongest first
+    max_candidates: int = 60  # Hough peaks examined, strongest first ...
+    max_misses: int = 10  # ... until this many in a row gave no line (the rest is clutter)
     candidate_inlier_m: float = 0.06  # point-to-Hough-line distance that counts as support
     inlier_sigmas: float = 3.0  # points kept by the refit, in residual standard deviations
     gap_factor: float = 3.0  # split where a gap exceeds this many expected point spacings
@@ -93,42 +95,52 @@ def fit_line_tls(pts: NDArray[np.float64], sigma_floor_m: float) -> _Fit:
 
     The normal is the minor axis of the scatter matrix (closed form for 2 x 2). The
     covariance is sigma² (JᵀJ)⁻¹ with residual Jacobian rows J_i = [-1, s_i] (s_i the
-    position of point i along the line); sigma is the residual RMS, floored.
+    position of point i along the line); sigma is the residual RMS, floored. Everything
+    follows from the first and second moments of the points (this runs ~40 times a scan).
     """
-    c = pts.mean(axis=0)
-    d = pts - c
-    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    k = len(pts)
+    sx, sy = (float(v) for v in pts.sum(axis=0))
+    m = pts.T @ pts
+    mxx, myy, mxy = float(m[0, 0]), float(m[1, 1]), float(m[0, 1])
+    cx, cy = sx / k, sy / k
+    sxx, syy, sxy = mxx - sx * cx, myy - sy * cy, mxy - sx * cy
     alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
-    n = np.array([math.cos(alpha), math.sin(alpha)])
-    rho = float(n @ c)
+    nx, ny = math.cos(alpha), math.sin(alpha)
+    rho = nx * cx + ny * cy
     if rho < 0.0:
-        n, rho, alpha = -n, -rho, alpha + math.pi
+        nx, ny, rho, alpha = -nx, -ny, -rho, alpha + math.pi
     alpha = (alpha + math.pi) % (2.0 * math.pi) - math.pi
-    resid = pts @ n - rho
-    ss = float(resid @ resid)
-    var = max(ss / max(len(pts) - 2, 1), sigma_floor_m**2)
-    s = pts @ np.array([-n[1], n[0]])
-    s1, s2, k = float(s.sum()), float(s @ s), len(pts)
+    ss = max(nx * nx * sxx + 2.0 * nx * ny * sxy + ny * ny * syy, 0.0)  # residual sum
+    var = max(ss / max(k - 2, 1), sigma_floor_m**2)
+    s1 = -ny * sx + nx * sy  # sums of the along-line positions and their squares
+    s2 = ny * ny * mxx - 2.0 * nx * ny * mxy + nx * nx * myy
     cov = var / (k * s2 - s1 * s1) * np.array([[s2, s1], [s1, k]])
     return _Fit(rho, alpha, cov, math.sqrt(ss / k))
 
 
-def _split_runs(
-    pts: NDArray[np.float64], idx: NDArray[np.intp], alpha: float, dphi: float,
-    config: LineConfig,
-) -> list[NDArray[np.intp]]:
+@dataclass(frozen=True, slots=True)
+class _Scan:
+    """Points (N, 2) of one scan in beam order, with their range, bearing and the beam step."""
+
+    pts: NDArray[np.float64]
+    r: NDArray[np.float64]
+    bearing: NDArray[np.float64]
+    dphi: float
+
+
+def _split_runs(scan: _Scan, idx: NDArray[np.intp], alpha: float, config: LineConfig
+                ) -> list[NDArray[np.intp]]:
     """Split inlier indices (beam order) where consecutive points are further apart than
     a few expected spacings r·dphi/|cos(incidence)|, clipped to [min_gap, max_gap]."""
-    p = pts[idx]
     if len(idx) < 2:
         return [idx]
-    step = np.hypot(*np.diff(p, axis=0).T)
-    r = np.hypot(p[:-1, 0], p[:-1, 1])
-    bearing = np.arctan2(p[:-1, 1], p[:-1, 0])
-    incid = np.maximum(np.abs(np.cos(bearing - alpha)), 0.2)
-    limit = np.clip(config.gap_factor * r * dphi / incid, config.min_gap_m, config.max_gap_m)
-    cuts = np.flatnonzero(step > limit) + 1
-    return np.split(idx, cuts)
+    d = np.diff(scan.pts[idx], axis=0)
+    head = idx[:-1]
+    incid = np.maximum(np.abs(np.cos(scan.bearing[head] - alpha)), 0.2)
+    limit = np.clip(config.gap_factor * scan.dphi * scan.r[head] / incid,
+                    config.min_gap_m, config.max_gap_m)
+    cuts = [0, *(np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 > limit**2) + 1).tolist(), len(idx)]
+    return [idx[a:b] for a, b in itertools.pairwise(cuts)]
 
 
 def extract_lines(scan: LaserScan, config: LineConfig | None = None) -> LineSet:
@@ -144,7 +156,8 @@ def extract_lines(scan: LaserScan, config: LineConfig | None = None) -> LineSet:
     )
     if peaks is None:
         return LineSet.empty()
-    dphi = abs(scan.angle_increment_rad)
+    sc = _Scan(pts, np.hypot(pts[:, 0], pts[:, 1]), np.arctan2(pts[:, 1], pts[:, 0]),
+               abs(scan.angle_increment_rad))
     cand = peaks.reshape(-1, 3)[:, 1:]
     dist = np.abs(
         pts[None, :, 0] * np.cos(cand[:, 1:2]) + pts[None, :, 1] * np.sin(cand[:, 1:2])
@@ -153,8 +166,8 @@ def extract_lines(scan: LaserScan, config: LineConfig | None = None) -> LineSet:
     support = dist < cfg.candidate_inlier_m
     free = np.ones(len(pts), dtype=bool)
     out: list[tuple[_Fit, NDArray[np.intp]]] = []
-    c = 0
-    while True:
+    c, misses = 0, 0
+    while misses < cfg.max_misses:
         # next candidate that still has enough unclaimed support (one pass per line)
         left = np.flatnonzero(np.count_nonzero(support[c:] & free, axis=1) >= cfg.min_points)
         if len(left) == 0:
@@ -162,9 +175,10 @@ def extract_lines(scan: LaserScan, config: LineConfig | None = None) -> LineSet:
         c += int(left[0])
         idx = np.flatnonzero(support[c] & free)
         pieces = [
-            seg for run in _split_runs(pts, idx, float(cand[c, 1]), dphi, cfg)
-            for seg in _refine(pts, run, dphi, cfg)
+            seg for run in _split_runs(sc, idx, float(cand[c, 1]), cfg)
+            for seg in _refine(sc, run, cfg)
         ]
+        misses = 0 if pieces else misses + 1
         for fit, used in _merge_collinear(pts, pieces, cfg):
             free[used] = False
             out.append((fit, used))
@@ -193,20 +207,21 @@ def _length(pts: NDArray[np.float64], fit: _Fit, idx: NDArray[np.intp]) -> float
     return float(np.hypot(*(e[1] - e[0])))
 
 
-def _refine(
-    pts: NDArray[np.float64], run: NDArray[np.intp], dphi: float, config: LineConfig
-) -> list[tuple[_Fit, NDArray[np.intp]]]:
+def _refine(scan: _Scan, run: NDArray[np.intp], config: LineConfig
+            ) -> list[tuple[_Fit, NDArray[np.intp]]]:
     """TLS-fit one run, drop its outliers, split again at the gaps that opens, and refit
     each piece; keep the clean, long enough pieces."""
-    if len(run) < config.min_points:
+    pts = scan.pts
+    if len(run) < config.min_points or math.dist(pts[run[0]], pts[run[-1]]) < config.min_length_m:
         return []
     fit = fit_line_tls(pts[run], config.sigma_floor_m)
     n = np.array([math.cos(fit.alpha), math.sin(fit.alpha)])
     resid = np.abs(pts[run] @ n - fit.rho)
     keep = run[resid <= max(config.inlier_sigmas * fit.rms, 2.0 * config.sigma_floor_m)]
     out = []
-    for piece in _split_runs(pts, keep, fit.alpha, dphi, config):
-        if len(piece) < config.min_points:
+    for piece in _split_runs(scan, keep, fit.alpha, config):
+        if len(piece) < config.min_points or (
+                math.dist(pts[piece[0]], pts[piece[-1]]) < config.min_length_m):
             continue
         f = fit_line_tls(pts[piece], config.sigma_floor_m)
         if f.rms <= config.max_rms_m and _length(pts, f, piece) >= config.min_length_m:
@@ -243,7 +258,8 @@ def _merge_collinear(
 class MatchConfig:
     """Point-to-line ICP of a scan on the last few scans (a laser-odometry front end)."""
 
-    max_iterations: int = 15
+    max_iterations: int = 12
+    max_points: int = 180  # the scan is thinned to about this many points
     start_pair_m: float = 0.5  # pairing distance of the first iteration ...
     end_pair_m: float = 0.1  # ... shrinking to this one
     normal_gap_m: float = 0.3  # neighbours further apart give no normal
@@ -252,6 +268,7 @@ class MatchConfig:
     min_pairs: int = 30
     converged_m: float = 1e-4
     window: int = 10  # register on the points of this many previous scans (a local map)
+    voxel_m: float = 0.05  # the local map keeps one point per cell of this size
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,24 +306,30 @@ def extend_reference(
     keep = old.age < config.window - 1
     c, s = math.cos(motion[2]), math.sin(motion[2])
     rot = np.array([[c, -s], [s, c]])  # frame of the new scan -> frame of old
-    pts = (old.points[keep] - motion[:2]) @ rot
-    nrm = old.normals[keep] @ rot
-    return ScanRef(np.vstack((new.points, pts)), np.vstack((new.normals, nrm)),
-                   np.concatenate((new.age, old.age[keep] + 1)))
+    pts = np.vstack((new.points, (old.points[keep] - motion[:2]) @ rot))
+    nrm = np.vstack((new.normals, old.normals[keep] @ rot))
+    age = np.concatenate((new.age, old.age[keep] + 1))
+    # one point per voxel, the newest: overlapping scans add little but cost time
+    cell = np.floor(pts / config.voxel_m).astype(np.int64)
+    _, first = np.unique(cell[:, 0] * 1_000_003 + cell[:, 1], return_index=True)
+    first.sort()
+    return ScanRef(pts[first], nrm[first], age[first])
 
 
 def register_scans(
     ref: ScanRef, points: NDArray[np.float64], init: NDArray[np.float64],
     prior_cov: NDArray[np.float64], config: MatchConfig,
-) -> tuple[NDArray[np.float64], bool]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
     """Relative pose (x, y, theta) of the current scan's frame in the reference scan's
     frame, from ``init`` (odometry, covariance ``prior_cov``) by Gauss-Newton point-to-line
     ICP with Huber weights; the odometry prior keeps it well posed in corridors. Returns
-    (estimate, converged with enough pairs); on failure the estimate is ``init``."""
+    the estimate and the information matrix (3, 3) of the scan alone (small along a
+    corridor), or ``(init, None)`` when there are too few pairs."""
     from scipy.spatial import cKDTree
 
     if len(ref.points) < config.min_pairs or len(points) < config.min_pairs:
-        return init, False
+        return init, None
+    points = points[:: max(1, len(points) // config.max_points)]
     tree = cKDTree(ref.points)
     prior_info = np.linalg.inv(prior_cov)
     x = init.astype(np.float64).copy()
@@ -319,7 +342,7 @@ def register_scans(
         dist, j = tree.query(q, distance_upper_bound=pair_m)
         ok = np.isfinite(dist)
         if np.count_nonzero(ok) < config.min_pairs:
-            return init, False
+            return init, None
         n, p, qq = ref.normals[j[ok]], ref.points[j[ok]], q[ok]
         r = np.einsum("ij,ij->i", n, qq - p)
         dq = np.column_stack((-(qq[:, 1] - x[1]), qq[:, 0] - x[0]))  # d q / d theta
@@ -328,10 +351,10 @@ def register_scans(
         w = np.where(a <= config.huber_m, 1.0, config.huber_m / np.maximum(a, 1e-12)) * w_sig
         dx = x - init
         dx[2] = (dx[2] + math.pi) % (2 * math.pi) - math.pi
-        hess = jac.T @ (jac * w[:, None]) + prior_info
+        info = jac.T @ (jac * w[:, None])
         grad = jac.T @ (w * r) + prior_info @ dx
-        step = -np.linalg.solve(hess, grad)
+        step = -np.linalg.solve(info + prior_info, grad)
         x += step
         if it > 2 and abs(step[0]) + abs(step[1]) + abs(step[2]) < config.converged_m:
             break
-    return x, True
+    return x, info
