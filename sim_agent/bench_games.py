@@ -32,6 +32,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MAPS = ("corridor", "aria/AMROffice.map", "aria/office.map")
 EVADERS = ("limit-cycle", "smart")
 BOOTSTRAP = 2000
+Row = dict[str, Any]  # one game, or one line of the table
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,16 +63,17 @@ def _data_dir() -> Path:
     return shared / "data" / "maps"
 
 
-def play(setup: Setup, map_spec: str, seed: int, max_time_s: float) -> dict[str, object]:
+def play(setup: Setup, map_spec: str, seed: int, max_time_s: float) -> Row:
     """One lock-step game; the result's fields plus the setup and the wall time."""
     cfg = load_config(
         None,
         sim={"seed": seed, "pursuers": setup.pursuers},
-        game={"map": map_spec, "max_time_s": max_time_s, "policy": setup.policy, "evader_policy": setup.evader},
+        game={"map": map_spec, "max_time_s": max_time_s, "policy": setup.policy,
+              "evader_policy": setup.evader},
     )
     t0 = time.perf_counter()
     result = asdict(LockstepGame(cfg).run())
-    row: dict[str, object] = {**asdict(setup), "seed": seed, "wall_s": round(time.perf_counter() - t0, 3)}
+    row: Row = {**asdict(setup), "seed": seed, "wall_s": round(time.perf_counter() - t0, 3)}
     for key in ("captured", "capture_time_s", "captured_by", "reason", "sim_time_s", "robot_robot_collisions",
                 "robot_wall_collisions", "min_pursuer_separation_m"):
         row[key] = result[key]
@@ -109,14 +112,14 @@ def _bootstrap(x: np.ndarray, stat: str, rng: np.random.Generator) -> tuple[floa
     return float(f(x)), float(lo), float(hi)
 
 
-def summarise(setup: Setup, rows: list[dict[str, object]], max_time_s: float) -> dict[str, object]:
+def summarise(setup: Setup, rows: list[Row], max_time_s: float) -> Row:
     """One line of the table."""
     rng = np.random.default_rng(12345)
     caught = [r for r in rows if r["captured"]]
-    times = np.asarray([float(r["capture_time_s"]) if r["captured"] else max_time_s for r in rows])  # type: ignore[arg-type]
+    times = np.asarray([float(r["capture_time_s"]) if r["captured"] else max_time_s for r in rows])
     med = _bootstrap(times, "median", rng)
     mean = _bootstrap(times, "mean", rng)
-    seps = [float(r["min_pursuer_separation_m"]) for r in rows if r["min_pursuer_separation_m"] is not None]  # type: ignore[arg-type]
+    seps = [float(r["min_pursuer_separation_m"]) for r in rows if r["min_pursuer_separation_m"] is not None]
     return {
         **asdict(setup),
         "games": len(rows),
@@ -124,36 +127,38 @@ def summarise(setup: Setup, rows: list[dict[str, object]], max_time_s: float) ->
         "capture_rate": round(len(caught) / len(rows), 4) if rows else math.nan,
         "median_s": round(med[0], 2), "median_lo": round(med[1], 2), "median_hi": round(med[2], 2),
         "mean_s": round(mean[0], 2), "mean_lo": round(mean[1], 2), "mean_hi": round(mean[2], 2),
-        "robot_robot": sum(int(r["robot_robot_collisions"]) for r in rows),  # type: ignore[call-overload]
-        "games_with_robot_robot": sum(1 for r in rows if int(r["robot_robot_collisions"]) > 0),  # type: ignore[call-overload]
-        "robot_wall": sum(int(r["robot_wall_collisions"]) for r in rows),  # type: ignore[call-overload]
+        "robot_robot": sum(int(r["robot_robot_collisions"]) for r in rows),
+        "games_with_robot_robot": sum(1 for r in rows if int(r["robot_robot_collisions"]) > 0),
+        "robot_wall": sum(int(r["robot_wall_collisions"]) for r in rows),
         "min_sep_m": round(min(seps), 3) if seps else math.nan,
-        "wall_s": round(sum(float(r["wall_s"]) for r in rows), 1),  # type: ignore[arg-type]
+        "wall_s": round(sum(float(r["wall_s"]) for r in rows), 1),
     }
 
 
-def _print_table(lines: list[dict[str, object]], max_time_s: float) -> None:
+def _print_table(lines: list[Row], max_time_s: float) -> None:
     print(f"capture time: over all games, no capture = {max_time_s:.0f} s; [95 % bootstrap interval]")
-    head = (f"{'scenario':8s} {'map':10s} {'np':>2s} {'evader':11s} {'policy':20s} {'games':>5s} {'capt':>6s} "
+    head = (f"{'scenario':8s} {'map':10s} {'np':>2s} {'evader':11s} {'policy':20s} {'games':>5s} "
+            f"{'capt':>6s} "
             f"{'median s':>21s} {'mean s':>21s} {'r-r':>4s} {'r-w':>4s} {'min sep':>7s}")
     print(head)
     print("-" * len(head))
     for s in lines:
-        print(f"{s['scenario']!s:8s} {s['map']!s:10s} {s['pursuers']!s:>2s} {s['evader']!s:11s} {s['policy']!s:20s} "
-              f"{s['games']!s:>5s} {float(s['capture_rate']):6.0%} "  # type: ignore[arg-type]
-              f"{float(s['median_s']):6.1f} [{float(s['median_lo']):5.1f},{float(s['median_hi']):6.1f}] "  # type: ignore[arg-type]
-              f"{float(s['mean_s']):6.1f} [{float(s['mean_lo']):5.1f},{float(s['mean_hi']):6.1f}] "  # type: ignore[arg-type]
-              f"{s['robot_robot']!s:>4s} {s['robot_wall']!s:>4s} {float(s['min_sep_m']):7.2f}")  # type: ignore[arg-type]
+        print(f"{s['scenario']!s:8s} {s['map']!s:10s} {s['pursuers']!s:>2s} {s['evader']!s:11s} "
+              f"{s['policy']!s:20s} "
+              f"{s['games']!s:>5s} {float(s['capture_rate']):6.0%} "
+              f"{float(s['median_s']):6.1f} [{float(s['median_lo']):5.1f},{float(s['median_hi']):6.1f}] "
+              f"{float(s['mean_s']):6.1f} [{float(s['mean_lo']):5.1f},{float(s['mean_hi']):6.1f}] "
+              f"{s['robot_robot']!s:>4s} {s['robot_wall']!s:>4s} {float(s['min_sep_m']):7.2f}")
 
 
-def _write_csv(path: Path, rows: list[dict[str, object]]) -> None:
+def _write_csv(path: Path, rows: list[Row]) -> None:
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
 
 
-def _plot(path: Path, groups: dict[Setup, list[dict[str, object]]], max_time_s: float) -> None:
+def _plot(path: Path, groups: dict[Setup, list[Row]], max_time_s: float) -> None:
     """Capture-time distributions (share of games captured by time t) per policy, one panel
     per map, evader and team size."""
     import matplotlib
@@ -161,7 +166,7 @@ def _plot(path: Path, groups: dict[Setup, list[dict[str, object]]], max_time_s: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels: dict[tuple[str, int, str], dict[str, list[dict[str, object]]]] = {}
+    panels: dict[tuple[str, int, str], dict[str, list[Row]]] = {}
     for setup, rows in groups.items():
         panels.setdefault((setup.map, setup.pursuers, setup.evader), {})[setup.policy] = rows
     n = len(panels)
@@ -171,7 +176,7 @@ def _plot(path: Path, groups: dict[Setup, list[dict[str, object]]], max_time_s: 
     t = np.linspace(0.0, max_time_s, 301)
     for ax, ((m, npur, ev), by_policy) in zip(axes.flat, sorted(panels.items()), strict=False):
         for policy, rows in sorted(by_policy.items()):
-            times = np.sort([float(r["capture_time_s"]) for r in rows if r["captured"]])  # type: ignore[arg-type]
+            times = np.sort([float(r["capture_time_s"]) for r in rows if r["captured"]])
             share = np.searchsorted(times, t, side="right") / max(1, len(rows))
             ax.step(t, share, where="post", label=f"{policy} ({len(rows)})")
         ax.set_title(f"{m}, {npur} pursuers, {ev} evader", fontsize=10)
@@ -190,7 +195,8 @@ def _plot(path: Path, groups: dict[Setup, list[dict[str, object]]], max_time_s: 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_agent.bench_games", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--games", type=int, default=100, help="seeds per policy on the default scenario (default 100)")
+    p.add_argument("--games", type=int, default=100,
+                   help="seeds per policy on the default scenario (default 100)")
     p.add_argument("--map-games", type=int, default=30,
                    help="seeds per configuration over maps and for 3 pursuers (default 30)")
     p.add_argument("--maps", nargs="+", default=list(DEFAULT_MAPS),
@@ -200,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", action="append", choices=["default", "maps", "three"],
                    help="play only these parts (repeatable; default all)")
     p.add_argument("--max-time", type=float, default=300.0, help="game time limit in s (default 300)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="parallel games (default: all cores)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
+                   help="parallel games (default: all cores)")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     args = p.parse_args(argv)
     parts = set(args.only or ["default", "maps", "three"])
@@ -210,23 +217,24 @@ def main(argv: list[str] | None = None) -> int:
         for s, spec in setups
         for seed in range(args.games if s.scenario == "default" else args.map_games)
     ]
-    groups: dict[Setup, list[dict[str, object]]] = {s: [] for s, _ in setups}
+    groups: dict[Setup, list[Row]] = {s: [] for s, _ in setups}
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         futures = [pool.submit(play, s, spec, seed, args.max_time) for s, spec, seed in jobs]
         for k, fut in enumerate(as_completed(futures), 1):
             row = fut.result()
-            groups[Setup(*(row[f] for f in ("scenario", "map", "pursuers", "evader", "policy")))].append(row)  # type: ignore[arg-type]
+            groups[Setup(*(row[f] for f in ("scenario", "map", "pursuers", "evader", "policy")))].append(row)
             el = time.perf_counter() - t0
             print(f"\r  games {k}/{len(jobs)}  {el:.0f} s elapsed, ~{el / k * (len(jobs) - k):.0f} s left ",
                   end="", file=sys.stderr, flush=True)
     print(file=sys.stderr)
-    lines = [summarise(s, sorted(rows, key=lambda r: int(r["seed"])), args.max_time)  # type: ignore[call-overload]
-             for s, rows in groups.items()]
+    for rows in groups.values():
+        rows.sort(key=lambda r: r["seed"])
+    lines = [summarise(s, rows, args.max_time) for s, rows in groups.items()]
     args.out.mkdir(parents=True, exist_ok=True)
     _print_table(lines, args.max_time)
     _write_csv(args.out / "summary.csv", lines)
-    _write_csv(args.out / "games.csv", [r for s in groups for r in sorted(groups[s], key=lambda r: int(r["seed"]))])  # type: ignore[call-overload]
+    _write_csv(args.out / "games.csv", [r for s in groups for r in groups[s]])
     _plot(args.out / "capture_times.png", groups, args.max_time)
     print(f"{len(jobs)} games in {time.perf_counter() - t0:.0f} s; wrote {args.out}/summary.csv, games.csv, "
           "capture_times.png")

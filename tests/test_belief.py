@@ -91,6 +91,17 @@ def test_fold_is_independent_of_arrival_order_and_of_who_cast_the_footprint() ->
     assert not a.p.flags.writeable
 
 
+def test_velocity_from_successive_detections() -> None:
+    """Detections 0.2 s apart moving 0.08 m each give a velocity of about 0.4 m/s; a long gap
+    resets it."""
+    b = bel.uniform(CELLS)
+    for k in range(20):
+        b = bel.fold(CELLS, b, [Frame(0.2 * (k + 1), (3.0, 7.0, 0.0), 0.0, 1.0, 8.0, (6.0 + 0.08 * k, 7.0))])
+    assert b.velocity[0] == pytest.approx(0.4, abs=0.02) and abs(b.velocity[1]) < 1e-9
+    b = bel.fold(CELLS, b, [Frame(10.0, (3.0, 7.0, 0.0), 0.0, 1.0, 8.0, (9.0, 7.0))])
+    assert b.velocity == (0.0, 0.0)
+
+
 def test_modes_are_spread_apart() -> None:
     """The search modes of a belief with two bumps are the two bumps, best first."""
     p = 0.6 * point_mass(3.0, 3.0) + 0.4 * point_mass(20.0, 11.0)

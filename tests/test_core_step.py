@@ -83,7 +83,8 @@ def test_game_over_from_anyone_stops_the_robot() -> None:
     """A game-over message from a teammate makes this robot stop where it is."""
     s = state_for(P2)
     s, out = step(s, Inputs(odometry=(odo(0.1, 2.0, 7.0),)), 0.1)
-    s, out = step(s, Inputs(odometry=(odo(0.2, 2.0, 7.0),), messages=(GameOver(P1, 0.2, "capture", P1, 0.7),)), 0.2)
+    over = GameOver(P1, 0.2, "capture", P1, 0.7)
+    s, out = step(s, Inputs(odometry=(odo(0.2, 2.0, 7.0),), messages=(over,)), 0.2)
     assert out.command == (0.0, 0.0) and s.game_over is not None
 
 

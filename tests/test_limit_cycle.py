@@ -112,7 +112,8 @@ def write_map(tmp: Path, w: float, h: float, homes: dict[RobotId, tuple[float, f
         for r, (x, y, th) in homes.items()
     )
     path = tmp / "room.map"
-    path.write_text(ROOM.format(w=round(1000 * w), h=round(1000 * h), n=len(segs), cairns=cairns, lines=lines))
+    text = ROOM.format(w=round(1000 * w), h=round(1000 * h), n=len(segs), cairns=cairns, lines=lines)
+    path.write_text(text)
     return path
 
 

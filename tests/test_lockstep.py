@@ -29,5 +29,6 @@ def test_default_game_ends_in_capture_without_collisions() -> None:
     assert r["captured_by"] in ("pursuer/1", "pursuer/2")
     assert r["true_distance_m"] is not None and r["true_distance_m"] < 0.9
     assert r["robot_robot_collisions"] == 0 and r["robot_wall_collisions"] == 0
-    for key in ("capture_time_s", "sim_time_s", "min_pursuer_separation_m", "path_length_m", "seed", "map", "version"):
+    for key in ("capture_time_s", "sim_time_s", "min_pursuer_separation_m", "path_length_m", "seed", "map",
+                "version"):
         assert key in r

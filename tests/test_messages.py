@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgpack
@@ -86,22 +87,20 @@ def test_malformed_report_fields_are_rejected(field: str, value: object, match: 
 @given(st.binary(max_size=300))
 def test_garbage_never_raises_anything_but_message_error(data: bytes) -> None:
     """Arbitrary bytes either decode or raise MessageError, never anything else."""
-    try:
+    with contextlib.suppress(MessageError):
         wire.decode(data, "g1")
-    except MessageError:
-        pass
 
 
-@given(st.dictionaries(st.sampled_from(["v", "game", "from", "t", "type", "pose", "vel", "phase", "pos", "cam",
-                                        "observer", "reason", "by", "dist", "avoiding", "target",
-                                        "seen", "cells"]),
-                       st.one_of(st.none(), st.integers(min_value=-(2**63), max_value=2**64 - 1), st.floats(), st.text(max_size=8),
-                                 st.lists(st.floats(), max_size=4), st.binary(max_size=9)), max_size=16))
+KEYS = ["v", "game", "from", "t", "type", "pose", "vel", "phase", "pos", "cam", "observer", "reason", "by",
+        "dist", "avoiding", "target", "seen", "cells"]
+VALUES = st.one_of(st.none(), st.integers(min_value=-(2**63), max_value=2**64 - 1), st.floats(),
+                   st.text(max_size=8), st.lists(st.floats(), max_size=4), st.binary(max_size=9))
+
+
+@given(st.dictionaries(st.sampled_from(KEYS), VALUES, max_size=16))
 def test_wrong_shapes_never_raise_anything_but_message_error(d: dict[str, object]) -> None:
     """Well-formed msgpack maps with wrong contents are rejected cleanly."""
     d.setdefault("v", 1)
     d.setdefault("game", "g1")
-    try:
+    with contextlib.suppress(MessageError):
         wire.decode(msgpack.packb(d), "g1")
-    except MessageError:
-        pass

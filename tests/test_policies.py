@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from agent.config import load_config
+from agent.config import GameConfig, load_config
 from agent.coordination import belief as bel
 from agent.coordination import evasion, policies
 from agent.coordination.messages import RobotState
@@ -17,8 +18,14 @@ from agent.core.step import Inputs, build_context, initial_state, step
 from agent.core.types import Odometry, Pose2, RobotId, Role
 from agent.maps.grid import OCCUPIED, OccupancyGrid
 
-P1, P2, P3, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.PURSUER, 3), RobotId(Role.EVADER, 0)
-R_S = 0.8
+P1, P2, P3 = (RobotId(Role.PURSUER, i) for i in (1, 2, 3))
+E0 = RobotId(Role.EVADER, 0)
+GAME = load_config(None).game
+R_S = GAME.capture_radius_m
+
+
+def game(policy: str) -> GameConfig:
+    return dataclasses.replace(GAME, policy=policy)
 
 
 def room(w_m: float = 12.0, h_m: float = 6.0, wall_x_m: float | None = None) -> OccupancyGrid:
@@ -57,20 +64,20 @@ def near(p: tuple[float, float], q: tuple[float, float], tol: float = 0.3) -> bo
 
 def test_global_max_sends_everyone_to_the_maximum() -> None:
     team = {P1: (5.0, 3.0), P2: (9.0, 3.0)}
-    d = policies.decide("global-max", CELLS, TWO, team, False, R_S, P2)
+    d = policies.decide(game("global-max"), CELLS, TWO, team, P2, tracking=False)
     assert near(d.targets[P1], A) and near(d.targets[P2], A)
 
 
 def test_local_max_climbs_the_local_neighbourhood() -> None:
     """A pursuer 1 m from the smaller bump goes there, not to the global maximum."""
-    d = policies.decide("local-max", CELLS, TWO, {P1: (8.8, 3.0), P2: (5.0, 3.0)}, False, R_S, P1)
+    d = policies.decide(game("local-max"), CELLS, TWO, {P1: (8.8, 3.0), P2: (5.0, 3.0)}, P1, tracking=False)
     assert near(d.targets[P1], B) and set(d.targets) == {P1}
 
 
 def test_local_max_breaks_ties_straight_ahead() -> None:
     """On a flat belief, local-max goes on in the direction it faces."""
     flat = bel.uniform(CELLS).p
-    d = policies.decide("local-max", CELLS, flat, {P1: (6.0, 3.0)}, False, R_S, P1, heading_rad=0.0)
+    d = policies.decide(game("local-max"), CELLS, flat, {P1: (6.0, 3.0)}, P1, tracking=False, heading_rad=0.0)
     tx, ty = d.targets[P1]
     assert tx > 6.9 and abs(ty - 3.0) < 0.8
 
@@ -78,7 +85,7 @@ def test_local_max_breaks_ties_straight_ahead() -> None:
 def test_improved_global_max_search_spreads_over_modes() -> None:
     """Eq. (8): two pursuers take the two modes, the best one going to the nearer pursuer."""
     team = {P1: (10.5, 3.0), P2: (1.5, 3.0)}
-    d = policies.decide("improved-global-max", CELLS, TWO, team, False, R_S, P1)
+    d = policies.decide(game("improved-global-max"), CELLS, TWO, team, P1, tracking=False)
     assert near(d.targets[P2], A) and near(d.targets[P1], B)
     assert d.roles == {P1: "searcher", P2: "searcher"}
 
@@ -88,7 +95,7 @@ def test_improved_global_max_tracking_targets_capture_points() -> None:
     e = (6.0, 3.0)
     p = bel.observe_detection(CELLS, bel.uniform(CELLS).p, e, (0.0025, 0.0, 0.0, 0.0025))
     team = {P1: (2.0, 3.0), P2: (6.0, 5.5)}
-    d = policies.decide("improved-global-max", CELLS, p, team, True, R_S, P1)
+    d = policies.decide(game("improved-global-max"), CELLS, p, team, P1, tracking=True)
     r = CAPTURE_AIM * R_S
     assert d.evader is not None and near(d.evader, e, 0.1)
     assert near(d.targets[P1], (e[0] - r, e[1]), 0.12) and near(d.targets[P2], (e[0], e[1] + r), 0.12)
@@ -102,7 +109,8 @@ def test_assigned_global_max_gives_distinct_slots_on_c(n: int) -> None:
     e = (6.0, 3.0)
     p = bel.observe_detection(CELLS, bel.uniform(CELLS).p, e, (0.0025, 0.0, 0.0, 0.0025))
     team = dict(list({P1: (3.0, 3.0), P2: (9.5, 4.0), P3: (6.0, 0.8)}.items())[:n])
-    decisions = [policies.decide("assigned-global-max", CELLS, p, team, True, R_S, me) for me in team]
+    g = game("assigned-global-max")
+    decisions = [policies.decide(g, CELLS, p, team, me, tracking=True) for me in team]
     d = decisions[0]
     assert all(x.targets == d.targets for x in decisions)
     targets = list(d.targets.values())
@@ -110,7 +118,7 @@ def test_assigned_global_max_gives_distinct_slots_on_c(n: int) -> None:
     r = CAPTURE_AIM * R_S
     assert all(math.dist(t, d.evader) == pytest.approx(r, abs=1e-9) for t in targets)  # type: ignore[arg-type]
     angles = sorted(math.atan2(t[1] - d.evader[1], t[0] - d.evader[0]) for t in targets)  # type: ignore[index]
-    gaps = np.diff(angles + [angles[0] + 2 * math.pi])
+    gaps = np.diff([*angles, angles[0] + 2 * math.pi])
     assert np.allclose(gaps, 2 * math.pi / n)
     nearest = min(team, key=lambda rid: math.dist(team[rid], e))
     assert d.roles[nearest] == "chaser"
@@ -121,17 +129,33 @@ def test_assigned_global_max_search_distinct_modes() -> None:
     """While searching, three pursuers get three distinct modes (Hungarian on path length)."""
     p = bumps((*A, 0.4), (*B, 0.35), (6.0, 5.0, 0.25))
     team = {P1: (10.5, 3.0), P2: (1.5, 3.0), P3: (6.0, 1.0)}
-    d = policies.decide("assigned-global-max", CELLS, p, team, False, R_S, P3)
+    d = policies.decide(game("assigned-global-max"), CELLS, p, team, P3, tracking=False)
     assert near(d.targets[P2], A) and near(d.targets[P1], B) and near(d.targets[P3], (6.0, 5.0))
+
+
+def test_improved_and_assigned_intercept_a_moving_evader() -> None:
+    """With the evader's velocity known, improved-global-max aims at where the evader will be
+    when the pursuer gets there (at most LEAD_S ahead), and assigned-global-max puts a slot
+    ahead of it for the pursuer coming from that side."""
+    e, v = (6.0, 3.0), (0.4, 0.0)
+    p = bel.observe_detection(CELLS, bel.uniform(CELLS).p, e, (0.0025, 0.0, 0.0, 0.0025))
+    team = {P1: (3.0, 3.0), P2: (10.0, 3.0)}
+    d = policies.decide(game("improved-global-max"), CELLS, p, team, P1, tracking=True, velocity=v)
+    ahead = policies.lead(d.evader, v, team[P1], GAME.pursuer_speed_mps)  # type: ignore[arg-type]
+    assert ahead[0] == pytest.approx(d.evader[0] + 0.4 * policies.LEAD_S)  # type: ignore[index]
+    assert near(d.targets[P1], (ahead[0] - CAPTURE_AIM * R_S, 3.0), 0.12)
+    a = policies.decide(game("assigned-global-max"), CELLS, p, team, P1, tracking=True, velocity=v)
+    assert a.roles[P1] == "chaser" and a.roles[P2] == "interceptor"
+    assert a.targets[P2][0] > a.targets[P1][0]  # the interceptor takes the slot ahead
 
 
 def test_follow_moves_the_targets_with_the_evader() -> None:
     """Between decisions the capture points follow the evader estimate, roles unchanged."""
     team = {P1: (2.0, 3.0), P2: (10.0, 3.0)}
     p0 = bel.observe_detection(CELLS, bel.uniform(CELLS).p, (6.0, 3.0), None)
-    d = policies.decide("assigned-global-max", CELLS, p0, team, True, R_S, P1)
+    d = policies.decide(game("assigned-global-max"), CELLS, p0, team, P1, tracking=True)
     p1 = bel.observe_detection(CELLS, bel.uniform(CELLS).p, (7.0, 3.5), None)
-    f = policies.follow(d, CELLS, p1, team, R_S)
+    f = policies.follow(d, CELLS, p1, team, game("assigned-global-max"))
     assert f.roles == d.roles and f.keys == d.keys
     assert f.evader is not None and near(f.evader, (7.0, 3.5), 0.15)
     assert all(math.dist(t, f.evader) == pytest.approx(CAPTURE_AIM * R_S) for t in f.targets.values())

@@ -16,8 +16,9 @@ The paper's eq. (4)-(5) restricted to the evader part (the map is known here):
 * **Update** (eq. 5, "evader state update", the sensor model of Vidal et al.): a camera frame
   without the evader multiplies every free cell inside the camera footprint by the miss
   probability ``q`` (footprint = field of view around the pan, up to the range, cut by walls
-  with a ray cast on a 0.1 m occlusion grid, see :func:`footprint`); a detection multiplies the belief by a Gaussian
-  around the reported position (covariance + cell size) plus a small floor for false alarms.
+  with a ray cast on a 0.1 m occlusion grid, see :func:`footprint`); a detection multiplies
+  the belief by a Gaussian around the reported position (covariance + cell size) plus a small
+  floor for false alarms.
 
 Everything is vectorised numpy/scipy on a few thousand cells: a prediction is one sparse
 mat-vec (~20 us), a footprint a few thousand array look-ups (~50 us).
@@ -45,6 +46,8 @@ MISS_PROBABILITY = 0.1
 FALSE_ALARM_FLOOR = 1e-5
 DETECTION_SIGMA_M = 0.25
 STEP_S = 0.2
+VELOCITY_GAIN = 0.25
+VELOCITY_GAP_S = 1.5
 RAY_STEP_RAD = 0.06
 RAY_SAMPLE = 1.5  # occlusion cells between samples: walls are at least 2 cells thick across
 OCCLUSION_M = 0.1
@@ -163,7 +166,7 @@ def _occlusion_grid(grid: OccupancyGrid) -> tuple[NDArray[np.bool_], float, int]
     h, w = -(-occ.shape[0] // f), -(-occ.shape[1] // f)
     padded = np.zeros((h * f, w * f), dtype=bool)
     padded[: occ.shape[0], : occ.shape[1]] = occ
-    coarse = padded.reshape(h, f, w, f).any(axis=(1, 3)).astype(np.uint8)
+    coarse = np.asarray(padded.reshape(h, f, w, f).any(axis=(1, 3)), dtype=np.uint8)
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     coarse = cv2.dilate(coarse, cross).astype(bool)
     res = f * grid.resolution_m
@@ -176,7 +179,9 @@ def _occlusion_grid(grid: OccupancyGrid) -> tuple[NDArray[np.bool_], float, int]
 
 @dataclass(frozen=True, slots=True)
 class Belief:
-    """The team's evader belief at ``stamp_s`` (s) and its latest detection.
+    """The team's evader belief at ``stamp_s`` (s), its latest detection, and the evader's
+    velocity (m/s) estimated from successive detections (the v^e of the paper's evader state
+    x^e = [q^e, v^e, w^e], eq. 3; zero after a gap of :data:`VELOCITY_GAP_S`).
 
     ``p`` is a read-only probability vector over the free cells of a :class:`BeliefGrid`.
     """
@@ -185,6 +190,7 @@ class Belief:
     stamp_s: float
     detected_s: float = -math.inf
     detected_at: Point | None = None
+    velocity: Point = (0.0, 0.0)
 
 
 def uniform(bg: BeliefGrid, stamp_s: float = 0.0) -> Belief:
@@ -214,9 +220,9 @@ def footprint(
 ) -> NDArray[np.int64]:
     """Free cells a camera at (x, y) looking along ``heading_rad`` sees within ``fov_rad`` and
     ``range_m`` (at most :data:`MAX_RANGE_M`): rays every :data:`RAY_STEP_RAD`, sampled every
-    :data:`RAY_SAMPLE` occlusion cells up to the first wall; a cell is seen when a visible sample falls where a
-    robot's centre can be in it (one of its reachable planning cells), so a wall inside a
-    cell never lets the far side count as seen."""
+    :data:`RAY_SAMPLE` occlusion cells up to the first wall; a cell is seen when a visible
+    sample falls where a robot's centre can be in it (one of its reachable planning cells), so
+    a wall inside a cell never lets the far side count as seen."""
     fov = min(fov_rad, 2.0 * math.pi)
     range_m = min(range_m, MAX_RANGE_M)
     n_rays = max(2, math.ceil(fov / RAY_STEP_RAD) + 1)
@@ -227,7 +233,8 @@ def footprint(
     pad = bg.occlusion_pad
     ox = min(max((x_m - bg.origin_x_m) / res, 0.0), ww - 2 * pad - 1) + pad
     oy = min(max((y_m - bg.origin_y_m) / res, 0.0), hh - 2 * pad - 1) + pad
-    flat = (oy + np.outer(np.sin(ang), k)).astype(np.intp) * ww + (ox + np.outer(np.cos(ang), k)).astype(np.intp)
+    rows = (oy + np.outer(np.sin(ang), k)).astype(np.intp)
+    flat = rows * ww + (ox + np.outer(np.cos(ang), k)).astype(np.intp)
     blocked = bg.occlusion.ravel()[flat]
     blocked[:, -1] = True
     visible = np.arange(len(k)) < blocked.argmax(axis=1)[:, None]
@@ -303,17 +310,30 @@ def fold(bg: BeliefGrid, belief: Belief, frames: list[Frame]) -> Belief:
     if not frames:
         return belief
     p, stamp = belief.p, belief.stamp_s
-    det_s, det_at = belief.detected_s, belief.detected_at
+    det_s, det_at, vel = belief.detected_s, belief.detected_at, belief.velocity
     for f in sorted(frames, key=lambda f: (f.stamp_s, f.observer, f.pan_rad)):
         if f.stamp_s > stamp:
             p, stamp = predict(bg, p, f.stamp_s - stamp), f.stamp_s
         if f.position is not None:
             p = observe_detection(bg, p, f.position, f.covariance)
-            if f.stamp_s >= det_s:
+            if f.stamp_s > det_s:
+                vel = _velocity(vel, det_at, det_s, f.position, f.stamp_s)
                 det_s, det_at = f.stamp_s, f.position
         else:
             p = observe_empty(bg, p, f.seen if f.seen is not None else frame_footprint(bg, f))
-    return Belief(_frozen(np.array(p)), stamp, det_s, det_at)
+    return Belief(_frozen(np.array(p)), stamp, det_s, det_at, vel)
+
+
+def _velocity(vel: Point, before: Point | None, before_s: float, now: Point, now_s: float) -> Point:
+    """Exponentially smoothed finite difference of two detections (m/s; ours)."""
+    dt = now_s - before_s
+    if before is None or dt > VELOCITY_GAP_S:
+        return 0.0, 0.0
+    a = VELOCITY_GAIN
+    return (
+        (1.0 - a) * vel[0] + a * (now[0] - before[0]) / dt,
+        (1.0 - a) * vel[1] + a * (now[1] - before[1]) / dt,
+    )
 
 
 # ---------------------------------------------------------------- reading the belief
@@ -343,7 +363,8 @@ def smoothed(bg: BeliefGrid, p: NDArray[np.float64], radius_m: float) -> NDArray
     ``radius_m / 2`` cut at ``radius_m`` (so a bump keeps its peak where its mass is): what a
     pursuer at that cell would look at, the score of the sum in eq. (8) (ours)."""
     half = max(1, round(radius_m / bg.resolution_m))
-    img = cv2.GaussianBlur(as_image(bg, p), (2 * half + 1, 2 * half + 1), 0.5 * half, borderType=cv2.BORDER_CONSTANT)
+    size = (2 * half + 1, 2 * half + 1)
+    img = cv2.GaussianBlur(as_image(bg, p), size, 0.5 * half, borderType=cv2.BORDER_CONSTANT)
     return np.asarray(img.ravel()[bg.cell_of_node], dtype=np.float64)
 
 

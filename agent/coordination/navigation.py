@@ -4,8 +4,9 @@ The planner works on a coarse grid (``planning_resolution_m``, 0.2 m by default)
 are traversable when their centre has at least ``radius + margin`` clearance on the fine map.
 Edges are 8-connected and weighted by length times a clearance penalty, so paths keep to the
 middle of corridors and doors; cells with less than ``radius + margin`` clearance (kept so a
-robot pushed near a wall can plan its way out) cost ``SOFT_PENALTY`` times more. Shortest paths come from ``scipy.sparse.csgraph.dijkstra`` (compiled,
-a few ms on a building), not a Python A*.
+robot pushed near a wall can plan its way out) cost ``SOFT_PENALTY`` times more. Shortest
+paths come from ``scipy.sparse.csgraph.dijkstra`` (compiled, a few ms on a building), not a
+Python A*.
 
 The follower is ours: it steers toward a carrot ``lookahead_m`` ahead on the path with a
 proportional heading controller, turns in place when the heading error is large, and slows
@@ -129,7 +130,9 @@ class PlanningGrid:
         col = ((a[0] - self.origin_x_m) + (b[0] - a[0]) * t) * (1.0 / self.resolution_m)
         row = ((a[1] - self.origin_y_m) + (b[1] - a[1]) * t) * (1.0 / self.resolution_m)
         h, w = self.shape
-        if min(col[0], col[-1], row[0], row[-1]) < 0 or max(col[0], col[-1]) >= w or max(row[0], row[-1]) >= h:
+        if min(col[0], col[-1], row[0], row[-1]) < 0:
+            return False
+        if max(col[0], col[-1]) >= w or max(row[0], row[-1]) >= h:
             return False
         return bool(self.traversable[row.astype(np.intp), col.astype(np.intp)].all())
 

@@ -19,14 +19,19 @@ precision (:func:`belief.most_likely`).
   q*_{k+1} = arg-max of the predicted belief (eq. 7). While the evader is tracked, every pursuer
   heads for its point of the circle C around q*_{k+1} (eq. 10), with theta* the bearing from
   q* to that pursuer, so the straight segment to it is the shortest way into the safe region.
+  The prediction uses the evader's estimated velocity (the v^e of the paper's evader state,
+  eq. 3), over the pursuer's time to get there, at most :data:`LEAD_S` (ours: the paper does
+  not give the horizon), so pursuers intercept instead of trailing.
   While searching, the pursuers' desired positions maximise the summed probability of eq. (8)
   under the paper's constraint that two vehicles cannot occupy the same cell: the n_p best
   modes of the score at least :data:`MODE_SEPARATION_M` apart, handed out greedily, best mode
   to the nearest free pursuer (ours: the paper does not say how eq. 8 is solved).
 * ``assigned-global-max`` (ours, `algorithms.md` 1.5): the same modes while searching, and
-  n_p evenly spaced points of C while tracking (one on the side of the pursuer nearest to
-  q*), both assigned by the Hungarian method (``linear_sum_assignment``) on path length over
-  the belief cells, with a bonus for keeping the previous assignment (hysteresis).
+  n_p evenly spaced points of C while tracking, around the predicted position as above, one
+  slot ahead of the evader when it moves (so someone cuts it off) or else on the side of the
+  pursuer nearest to q*; both assigned by the Hungarian method (``linear_sum_assignment``) on
+  path length over the belief cells, with a bonus for keeping the previous assignment
+  (hysteresis).
 
 C is drawn with radius ``aim * r_s`` (aim < 1, ours) so that arriving at the point means
 d <= r_s despite estimation noise: the paper asks for "a certain location that lies in the
@@ -43,6 +48,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import dijkstra
 
+from agent.config import GameConfig
 from agent.coordination import belief as bel
 from agent.coordination.belief import BeliefGrid
 from agent.coordination.pursuit import capture_point, circle_slots
@@ -56,6 +62,8 @@ CAPTURE_AIM = 0.75
 MASS_WEIGHT_M = 3.0
 KEEP_BONUS_M = 2.0
 SNAP_M = 1.5
+LEAD_S = 2.0
+MOVING_MPS = 0.15
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,40 +87,48 @@ class Decision:
 
 
 def decide(
-    policy: str,
+    game: GameConfig,
     bg: BeliefGrid,
     predicted: NDArray[np.float64],
     team: dict[RobotId, Point],
-    tracking: bool,
-    capture_radius_m: float,
     me: RobotId,
+    *,
+    tracking: bool,
+    velocity: Point = (0.0, 0.0),
     previous: Decision | None = None,
     heading_rad: float = 0.0,
 ) -> Decision:
-    """Targets for the pursuers ``team`` (id -> position, m) under ``policy``.
+    """Targets for the pursuers ``team`` (id -> position, m) under ``game.policy``.
 
     ``predicted`` is the belief predicted to the next decision instant (eq. 4); ``tracking``
-    whether the evader was detected recently; ``heading_rad`` is ``me``'s heading (local-max's
-    tie-break). Only ``me``'s row is computed for local-max, every row for the others.
+    whether the evader was detected recently, ``velocity`` its estimated velocity (m/s);
+    ``heading_rad`` is ``me``'s heading (local-max's tie-break). Only ``me``'s row is computed
+    for local-max, every row for the others.
     """
+    policy = game.policy
     if policy == "global-max":
         d = _global_max(bg, predicted, team, tracking)
     elif policy == "local-max":
         d = _local_max(bg, predicted, team, tracking, me, heading_rad)
     elif policy == "improved-global-max":
-        d = _improved(bg, predicted, team, tracking, capture_radius_m)
+        d = _improved(bg, predicted, team, tracking, velocity, game)
     elif policy == "assigned-global-max":
-        d = _assigned(bg, predicted, team, tracking, capture_radius_m, previous)
+        d = _assigned(bg, predicted, team, tracking, velocity, game, previous)
     else:
         raise ValueError(f"unknown pursuit policy {policy!r}")
     if tracking or previous is None or previous.tracking:
         return d
     # search targets that moved less than SNAP_M stay put (ours: no dithering, fewer re-plans)
-    targets = {
-        rid: previous.targets[rid] if rid in previous.targets and math.dist(previous.targets[rid], t) < SNAP_M else t
-        for rid, t in d.targets.items()
-    }
+    old = previous.targets
+    targets = {r: old[r] if r in old and math.dist(old[r], t) < SNAP_M else t for r, t in d.targets.items()}
     return replace(d, targets=targets)
+
+
+def lead(evader: Point, velocity: Point, pursuer: Point, pursuer_speed_mps: float) -> Point:
+    """The evader's position predicted at constant velocity over the time the pursuer needs
+    to get to it (straight line), at most :data:`LEAD_S`."""
+    tau = min(LEAD_S, math.dist(evader, pursuer) / pursuer_speed_mps)
+    return evader[0] + velocity[0] * tau, evader[1] + velocity[1] * tau
 
 
 def _role(tracking: bool) -> str:
@@ -143,8 +159,9 @@ def _local_max(
     values = predicted[window]
     top = float(values.max())
     best_cells = window[values >= top * (1.0 - 1e-6)]
-    ahead = np.cos(np.arctan2(bg.node_y_m[best_cells] - here[1], bg.node_x_m[best_cells] - here[0]) - heading_rad)
-    far = np.hypot(bg.node_y_m[best_cells] - here[1], bg.node_x_m[best_cells] - here[0]) > 0.5 * LOCAL_WINDOW_M
+    dx, dy = bg.node_x_m[best_cells] - here[0], bg.node_y_m[best_cells] - here[1]
+    ahead = np.cos(np.arctan2(dy, dx) - heading_rad)
+    far = np.hypot(dx, dy) > 0.5 * LOCAL_WINDOW_M
     best = int(best_cells[np.argmax(ahead + far)])
     target = bg.xy(best)
     return Decision("local-max", tracking, {me: target}, {me: _role(tracking)})
@@ -155,16 +172,12 @@ def _improved(
     predicted: NDArray[np.float64],
     team: dict[RobotId, Point],
     tracking: bool,
-    capture_radius_m: float,
+    velocity: Point,
+    game: GameConfig,
 ) -> Decision:
     ids = sorted(team)
     if tracking:
-        q = bel.most_likely(bg, predicted)
-        r = CAPTURE_AIM * capture_radius_m
-        targets = {rid: capture_point(q, team[rid], r) for rid in ids}
-        return Decision(
-            "improved-global-max", True, targets, dict.fromkeys(ids, "chaser"), q, tuple(targets.values())
-        )
+        return _improved_targets(bel.most_likely(bg, predicted), ids, team, velocity, game)
     found, _ = search_modes(bg, predicted, len(ids))
     dist = bg.distances_from([team[rid] for rid in ids])
     free = list(range(len(ids)))
@@ -180,12 +193,25 @@ def _improved(
     return Decision("improved-global-max", False, chosen, dict.fromkeys(ids, "searcher"), keys=keys)
 
 
+def _improved_targets(
+    q: Point, ids: list[RobotId], team: dict[RobotId, Point], velocity: Point, game: GameConfig
+) -> Decision:
+    """Eq. (10) for every pursuer, around its own prediction of q*_{k+1}."""
+    r = CAPTURE_AIM * game.capture_radius_m
+    targets = {
+        rid: capture_point(lead(q, velocity, team[rid], game.pursuer_speed_mps), team[rid], r) for rid in ids
+    }
+    roles = dict.fromkeys(ids, "chaser")
+    return Decision("improved-global-max", True, targets, roles, q, tuple(targets.values()))
+
+
 def _assigned(
     bg: BeliefGrid,
     predicted: NDArray[np.float64],
     team: dict[RobotId, Point],
     tracking: bool,
-    capture_radius_m: float,
+    velocity: Point,
+    game: GameConfig,
     previous: Decision | None,
 ) -> Decision:
     ids = sorted(team)
@@ -196,9 +222,13 @@ def _assigned(
         q = bel.most_likely(bg, predicted)
         qn = bg.node_at(*q)
         nearest = min(range(len(ids)), key=lambda i: (dist[i, qn], i))
-        px, py = team[ids[nearest]]
-        phi = math.atan2(py - q[1], px - q[0])
-        slots = circle_slots(q, CAPTURE_AIM * capture_radius_m, len(ids), phi)
+        c = lead(q, velocity, team[ids[nearest]], game.pursuer_speed_mps)
+        if math.hypot(*velocity) > MOVING_MPS:
+            phi = math.atan2(velocity[1], velocity[0])
+        else:
+            px, py = team[ids[nearest]]
+            phi = math.atan2(py - c[1], px - c[0])
+        slots = circle_slots(c, CAPTURE_AIM * game.capture_radius_m, len(ids), phi)
         cols = [bg.node_at(*s) for s in slots]
         cost = dist[:, cols].copy()
         for i, rid in enumerate(ids):
@@ -240,20 +270,22 @@ def follow(
     bg: BeliefGrid,
     belief: NDArray[np.float64],
     team: dict[RobotId, Point],
-    capture_radius_m: float,
+    game: GameConfig,
+    velocity: Point = (0.0, 0.0),
 ) -> Decision:
     """Between decisions while tracking: move the targets with the evader estimate of the
-    latest ``belief``, keeping the roles and the assignment (no path lengths needed, so it
-    runs every tick)."""
+    latest ``belief`` (and its velocity), keeping the roles and the assignment (no path lengths
+    needed, so it runs on every new camera frame)."""
     q = bel.most_likely(bg, belief)
-    r = CAPTURE_AIM * capture_radius_m
     if previous.policy == "global-max":
         return replace(previous, targets=dict.fromkeys(previous.targets, q), evader=q)
     if previous.policy == "improved-global-max":
-        targets = {rid: capture_point(q, team.get(rid, p), r) for rid, p in previous.targets.items()}
-        return replace(previous, targets=targets, evader=q, slots=tuple(targets.values()))
+        ids = [rid for rid in sorted(previous.targets) if rid in team]
+        return _improved_targets(q, ids, team, velocity, game)
     if previous.policy == "assigned-global-max" and previous.keys is not None:
-        slots = circle_slots(q, r, len(previous.slots), previous.phi_rad)
+        chaser = next((rid for rid, role in previous.roles.items() if role == "chaser" and rid in team), None)
+        c = lead(q, velocity, team[chaser], game.pursuer_speed_mps) if chaser is not None else q
+        slots = circle_slots(c, CAPTURE_AIM * game.capture_radius_m, len(previous.slots), previous.phi_rad)
         targets = {rid: slots[k] for rid, k in previous.keys.items()}
         return replace(previous, targets=targets, evader=q, slots=tuple(slots))
     return previous

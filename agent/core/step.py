@@ -9,8 +9,9 @@ One step folds the inputs into the state (pose, peers, camera frames into the ev
 game over), decides what to do (the pursuit policy of ``config.game.policy`` on the belief,
 the evasion policy of ``config.game.evader_policy``, or stop), drives there (Move To
 Destination on a path planned on the known map, with Collision Avoidance on limit cycles for
-the paper's policies and the evader), gates the command through the safety rules and emits
-the messages for the team.
+the paper's policies and the evader, :func:`_navigate`; the baselines global-max and
+local-max keep the platform's re-planning round obstructing robots, :func:`_obstacles`),
+gates the command through the safety rules and emits the messages for the team.
 
 Decentralised: every pursuer folds the same camera frames (its own one tick late, with its
 teammates' that arrive then, so in lock-step all beliefs are identical) and decides the team's
@@ -53,17 +54,18 @@ from agent.core.types import (
 from agent.maps.grid import OccupancyGrid
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
 
-PEER_STALE_S = 3.0
+PEER_STALE_S = 3.0  # a peer not heard from for this long is left out of decisions
 WAYPOINT_REACHED_M = 1.0
-DECIDE_S = 1.0
-SEARCH_DECIDE_S = 2.0
+DECIDE_S = 1.0  # team decisions while tracking, on multiples of this time (s)
+SEARCH_DECIDE_S = 2.0  # ... and while searching
+VELOCITY_FRESH_S = 1.0  # the evader velocity estimate is used this long after a detection
 PAPER_NAVIGATION = ("improved-global-max", "assigned-global-max")
-CYCLE_MARGIN_M = 0.25
-INFLUENCE_M = 1.5
-EVADER_CYCLE_MARGIN_M = 0.5
-STATIC_RANGE_M = 1.5
-UNMAPPED_CLEARANCE_M = 0.3
-PROBE_M = 0.6
+CYCLE_MARGIN_M = 0.25  # pursuer cycle radius = two robot radii + this
+INFLUENCE_M = 1.5  # robots farther than the cycle radius + this are not avoided
+EVADER_CYCLE_MARGIN_M = 0.5  # the evader's cycle radius r = r_s + this (r > r_s, section III.C)
+STATIC_RANGE_M = 1.5  # unmapped laser returns nearer than this can be static obstacles
+UNMAPPED_CLEARANCE_M = 0.3  # ... when this far from any mapped wall
+PROBE_M = 0.6  # the cycle's flow must stay on traversable cells this far ahead
 BLOCKED_TURN_RADPS = 0.6
 MIN_LOOKAHEAD_M = 0.3
 BODY_MARGIN_M = 0.03
@@ -240,6 +242,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
         state, (v, w) = _evader_decide(state, now)
 
     if state.game_over is None:
+        assert state.pose is not None
         avoiding = state.avoidance.obstacle if state.avoidance is not None else None
         v, w = safety.gate(
             v,
@@ -339,7 +342,8 @@ def _frame(r: EvaderReport, cells: BeliefGrid) -> Frame:
         if seen.max() >= cells.n_nodes:
             seen = None
     return Frame(
-        r.stamp_s, (o.x_m, o.y_m, o.theta_rad), r.pan_rad, r.fov_rad, r.range_m, r.position, r.covariance, seen
+        r.stamp_s, (o.x_m, o.y_m, o.theta_rad), r.pan_rad, r.fov_rad, r.range_m, r.position, r.covariance,
+        seen,
     )
 
 
@@ -396,7 +400,8 @@ def _fold_detections(
     pose = state.pose
     min_conf = state.ctx.config.game.min_detection_confidence
     for ds in sets:
-        best = max((d for d in ds.detections if d.confidence >= min_conf), key=lambda d: d.confidence, default=None)
+        sure = [d for d in ds.detections if d.confidence >= min_conf]
+        best = max(sure, key=lambda d: d.confidence, default=None)
         pos: Point | None = None
         cov: tuple[float, float, float, float] | None = None
         if best is not None and best.range_m is not None:
@@ -405,13 +410,15 @@ def _fold_detections(
             pos = (pose.x_m + best.range_m * c, pose.y_m + best.range_m * s)
             # polar -> Cartesian covariance (range along c,s; bearing across)
             sr2, sb2 = best.sigma_range_m**2, (best.range_m * best.sigma_bearing_rad) ** 2
-            cov = (c * c * sr2 + s * s * sb2, c * s * (sr2 - sb2), c * s * (sr2 - sb2), s * s * sr2 + c * c * sb2)
+            cxy = c * s * (sr2 - sb2)
+            cov = (c * c * sr2 + s * s * sb2, cxy, cxy, s * s * sr2 + c * c * sb2)
             if sighting is None or ds.stamp_s >= sighting.stamp_s:
                 sighting = Sighting(pos, ds.stamp_s, state.ctx.me, cov)
         seen = b""
         if pos is None:  # cast the footprint once, for the whole team
             cells = state.ctx.cells
-            nodes = bel.footprint(cells, pose.x_m, pose.y_m, pose.theta_rad + ds.camera_pan_rad, ds.fov_rad, ds.max_range_m)
+            heading = pose.theta_rad + ds.camera_pan_rad
+            nodes = bel.footprint(cells, pose.x_m, pose.y_m, heading, ds.fov_rad, ds.max_range_m)
             seen = nodes.astype("<u4").tobytes()
         reports.append(
             EvaderReport(
@@ -456,7 +463,7 @@ def _check_capture(state: AgentState, now: float) -> GameOver | None:
     return None
 
 
-def _team(state: AgentState, now: float) -> dict[RobotId, Point]:
+def _team(state: AgentState) -> dict[RobotId, Point]:
     """The pursuers' positions as the team shared them last tick (this robot's own
     published pose, its current one on the first tick), the input every pursuer decides on."""
     assert state.pose is not None
@@ -473,7 +480,7 @@ def _pursuer_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[fl
     assert pose is not None and belief is not None
     g = ctx.config.game
     tracking = belief.detected_s >= now - g.sighting_timeout_s
-    team = _team(state, now)
+    team = _team(state)
     prev = state.decision
     period = DECIDE_S if tracking else SEARCH_DECIDE_S
     due = (
@@ -485,14 +492,15 @@ def _pursuer_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[fl
     if due:
         predicted = bel.predict(ctx.cells, belief.p, now + g.period_s - belief.stamp_s)
         state.decision = policies.decide(
-            g.policy, ctx.cells, predicted, team, tracking, g.capture_radius_m, ctx.me, prev, pose.theta_rad
+            g, ctx.cells, predicted, team, ctx.me,
+            tracking=tracking, velocity=_velocity(belief, now), previous=prev, heading_rad=pose.theta_rad,
         )
         state.decided_s = now
     elif tracking and belief.stamp_s != state.decision_stamp_s:
         # a new camera frame: the symmetric random walk does not move the belief's mode, so
         # q* comes from the posterior
         assert prev is not None
-        state.decision = policies.follow(prev, ctx.cells, belief.p, team, g.capture_radius_m)
+        state.decision = policies.follow(prev, ctx.cells, belief.p, team, g, _velocity(belief, now))
     state.decision_stamp_s = belief.stamp_s
     assert state.decision is not None
     goal = state.decision.targets[ctx.me]
@@ -504,6 +512,11 @@ def _pursuer_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[fl
         radius = 2.0 * ctx.config.robot.radius_m + CYCLE_MARGIN_M
         return _navigate(state, goal, now, speed, replan_s, movers, radius, yield_always=False)
     return _go(state, goal, now, speed, replan_s, _obstacles(state, goal, now))
+
+
+def _velocity(belief: Belief, now: float) -> Point:
+    """The evader's estimated velocity while its last detection is recent, else zero (m/s)."""
+    return belief.velocity if now - belief.detected_s < VELOCITY_FRESH_S else (0.0, 0.0)
 
 
 def _evader_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[float, float]]:
@@ -636,9 +649,12 @@ def _navigate(
     every one, as the evader does) or around an unmapped obstacle seen by the laser.
 
     The cycle's direction comes from eq. (16)-(17) at the start of the avoidance and is kept
-    until it ends (hysteresis). Where walls leave no room for the cycle (the flow points into
-    a non-traversable cell within :data:`PROBE_M`), the robot instead follows a path planned
-    round the obstacle's disc, keeping its role."""
+    until it ends (hysteresis); the avoidance ends once the obstacle is passed
+    (:func:`limit_cycle.passed`) or out of reach. Where walls leave no room for the cycle (the
+    flow points into a non-traversable cell within :data:`PROBE_M`), the robot keeps its role
+    but instead plans round a standing obstacle, or steps aside for a moving one and waits
+    (:func:`_give_way`; ours). A pursuer plans round the robots standing aside for it. The
+    evader plans round the pursuers within 5 m and takes the cycle where there is room."""
     ctx, pose = state.ctx, state.pose
     assert pose is not None
     here = (pose.x_m, pose.y_m)
@@ -677,8 +693,10 @@ def _navigate(
     if static is not None:
         r_static = ctx.config.robot.radius_m + CYCLE_MARGIN_M
         d = math.dist(here, static)
-        keep = cur is not None and cur.obstacle is None and not limit_cycle.passed(here, way, static, r_static)
-        if (keep or limit_cycle.obstructs(here, vel, static, (0.0, 0.0), r_static)) and (best is None or d < best[0]):
+        keep = cur is not None and cur.obstacle is None
+        keep = keep and not limit_cycle.passed(here, way, static, r_static)
+        hit = limit_cycle.obstructs(here, vel, static, (0.0, 0.0), r_static)
+        if (keep or hit) and (best is None or d < best[0]):
             best = (d, None, static, (0.0, 0.0), r_static)
     if best is None:
         state.avoidance = None
@@ -714,7 +732,8 @@ def _give_way(state: AgentState, keeper: Mover, speed: float) -> tuple[AgentStat
     spot = a.spot
     if spot is None:
         spot = here
-        for i in limit_cycle.give_way_spot(planner.node_x_m, planner.node_y_m, here, keeper, GIVE_WAY_LINE_M)[:20]:
+        spots = limit_cycle.give_way_spot(planner.node_x_m, planner.node_y_m, here, keeper, GIVE_WAY_LINE_M)
+        for i in spots[:20]:
             p = (float(planner.node_x_m[i]), float(planner.node_y_m[i]))
             if planner.segment_clear(here, p):
                 spot = p
@@ -812,8 +831,8 @@ def _own_state(state: AgentState, now: float) -> RobotState:
 
 def _circle(centre: Point, radius_m: float, n: int = 32) -> tuple[Point, ...]:
     return tuple(
-        (centre[0] + radius_m * math.cos(2.0 * math.pi * k / n), centre[1] + radius_m * math.sin(2.0 * math.pi * k / n))
-        for k in range(n + 1)
+        (centre[0] + radius_m * math.cos(a), centre[1] + radius_m * math.sin(a))
+        for a in (2.0 * math.pi * k / n for k in range(n + 1))
     )
 
 
@@ -840,7 +859,8 @@ def _viz(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
         role = d.roles.get(me, state.phase) if d is not None else state.phase
         label = f"{role}, avoiding {a.obstacle or 'an obstacle'}" if a is not None else role
         items.append(VizPoints(f"{base}/role", ((pose.x_m, pose.y_m),), 0.05, (255, 255, 255), (label,)))
-    if d is not None and d is not before.decision and (state.decided_s != before.decided_s or state.tick % ROLE_VIZ_TICKS == 1):
+    fresh_decision = state.decided_s != before.decided_s or state.tick % ROLE_VIZ_TICKS == 1
+    if d is not None and d is not before.decision and fresh_decision:
         ids = sorted(d.targets)
         items.append(VizPoints(f"{base}/targets", tuple(d.targets[i] for i in ids), 0.15, (255, 140, 0),
                                tuple(f"{i} {d.roles.get(i, '')}" for i in ids)))
