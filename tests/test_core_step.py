@@ -13,6 +13,7 @@ from agent.coordination.policies import CAPTURE_AIM
 from agent.core.step import Inputs, build_context, initial_state, step
 from agent.core.types import Detection, DetectionSet, Odometry, Pose2, RobotId, Role
 from agent.maps.loader import load_map
+from agent.viz.events import VizGrid
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)
 CFG = load_config(None)
@@ -126,3 +127,14 @@ def test_commands_respect_the_robot_limits() -> None:
         s, out = step(s, Inputs(odometry=(odo(0.1 * k, 2.0, 7.0, 0.3 * k),)), 0.1 * k)
         v, w = out.command
         assert abs(v) <= CFG.robot.max_v_mps and abs(w) <= CFG.robot.max_w_radps + 1e-12
+
+
+def test_pursuer_draws_its_belief_role_and_targets() -> None:
+    """The visual items include the belief map as a grid image, the role and the targets."""
+    s = state_for(P1)
+    s, out = step(s, Inputs(odometry=(odo(0.1, 2.0, 7.0),)), 0.1)
+    grids = [v for v in out.viz if isinstance(v, VizGrid)]
+    assert grids and len(grids[0].pixels) == grids[0].width * grids[0].height
+    assert grids[0].resolution_m == pytest.approx(0.4) and max(grids[0].pixels) == 255
+    paths = {v.path for v in out.viz}
+    assert {"world/agents/pursuer1/role", "world/agents/pursuer1/targets"} <= paths

@@ -19,6 +19,8 @@ The paper's eq. (4)-(5) restricted to the evader part (the map is known here):
   with a ray cast on a 0.1 m occlusion grid, see :func:`footprint`); a detection multiplies
   the belief by a Gaussian around the reported position (covariance + cell size) plus a small
   floor for false alarms.
+* **Velocity** (the v^e of the evader state, eq. 3): smoothed finite differences of
+  successive detections, for the policies' prediction of where the evader will be (ours).
 
 Everything is vectorised numpy/scipy on a few thousand cells: a prediction is one sparse
 mat-vec (~20 us), a footprint a few thousand array look-ups (~50 us).

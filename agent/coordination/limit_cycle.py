@@ -15,16 +15,20 @@
   line), else clockwise.
 * **Controller** (eq. 18-19): the field is rotation-symmetric, so eq. (18)'s frame rotation
   drops out and only the obstacle's translation enters, as a feed-forward velocity ``u``:
-  the desired velocity is ``f + u``, ``v = |f + u|`` (clipped to the robot's limit) and the
-  turn rate is eq. (19)'s curvature term ``(x' y'' - y' x'') / (x'^2 + y'^2)`` along the flow,
-  plus a proportional heading feedback (ours) because a real base is never exactly on the flow.
+  the desired velocity is ``f + u``, ``v = |f + u|`` (clipped to the robot's limit, and
+  scaled by cos^2 of the heading error) and the turn rate is eq. (19)'s curvature term
+  ``(x' y'' - y' x'') / (x'^2 + y'^2)`` along the flow, plus a proportional heading feedback
+  (ours) because a real base is never exactly on the flow.
 * **Roles** (the dynamic role rule of section III.B.3, made explicit; ours where the paper is
   silent): robot A *obstructs* robot B when A lies ahead of B and B, moving along its way,
   would come within the cycle radius of A within a short horizon. The obstructed robot switches
   to Collision Avoidance around the obstructing one, which keeps its Move To Destination as
-  the dynamic obstacle. When each obstructs the other, the one already avoiding keeps
-  avoiding; otherwise the one farther from its destination avoids, ties to the higher id.
-  Roles are re-evaluated every tick, so they swap when the obstruction reverses.
+  the dynamic obstacle (and, once the other avoids it, is not obstructed by it). When each
+  obstructs the other, the one already avoiding keeps avoiding; otherwise the one farther
+  from its destination avoids, ties to the higher id. Roles are re-evaluated every tick from
+  the shared states, so they swap when the obstruction reverses. Where walls leave no room
+  for a cycle, the avoiding robot steps aside to a spot off the other's way and waits
+  (:func:`give_way_spot`, ours).
 """
 
 from __future__ import annotations

@@ -2,18 +2,19 @@
 
 Every pursuer runs the same function on the same inputs (the shared belief and the poses the
 team published), computes every pursuer's target and takes its own row, so the team agrees
-without a leader. ``score`` below is the predicted belief summed over a small square around
-each cell (:func:`belief.smoothed`): what a pursuer standing there would look at. Every
-target that stands for the evader (q*_{k+1}, eq. 7) is the arg-max refined to sub-cell
-precision (:func:`belief.most_likely`).
+without a leader; decisions are taken every second while tracking and every two seconds
+while searching (the caller's cadence). The search ``score`` is the predicted belief
+Gaussian-weighted over about a metre around each cell (:func:`search.score`): what a pursuer
+standing there would look at. Every target that stands for the evader (q*_{k+1}, eq. 7) is
+the arg-max refined to sub-cell precision (:func:`belief.most_likely`).
 
 * ``global-max`` (Vidal et al. 2002): every pursuer heads for the arg-max of the predicted
   belief over the whole map (the same cell for all, so the team bunches).
 * ``local-max`` (Vidal et al. 2002): each pursuer heads for the arg-max of the predicted
   belief over its own neighbourhood, the cells within :data:`LOCAL_WINDOW_M` of path length
-  (ours: Vidal's one-step reachable set, scaled to our 0.4 m cells and half-second
-  decisions). Ties (a flat belief) go to a cell at least half the window away, most nearly
-  straight ahead (ours).
+  (ours: Vidal's one-step reachable set, scaled to our 0.4 m cells and decision period).
+  Ties (a flat belief) go to a cell at least half the window away, most nearly straight
+  ahead (ours).
   Both baselines use a point sensor model, as Vidal et al.'s definitions do.
 * ``improved-global-max`` (the paper, eq. 7-10): the predicted evader position
   q*_{k+1} = arg-max of the predicted belief (eq. 7). While the evader is tracked, every pursuer

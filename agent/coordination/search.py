@@ -1,8 +1,8 @@
 """Search from the belief: where the pursuers look while the evader is not tracked.
 
-The score of a cell is the predicted belief summed over a square of half-side
-:data:`SCORE_RADIUS_M` around it, the mass a pursuer standing there would look at (ours: a
-cheap stand-in for the footprint sums of Hespanha et al.). The search targets are the modes of
+The score of a cell is the predicted belief Gaussian-weighted over :data:`SCORE_RADIUS_M`
+around it, the mass a pursuer standing there would look at (ours: a cheap stand-in for the
+footprint sums of Hespanha et al.). The search targets are the modes of
 that score, at least :data:`MODE_SEPARATION_M` apart: the maximisers of the paper's eq. (8)
 under its constraint that two vehicles cannot occupy the same cell. When a region is seen
 empty its mass drops and the modes move on, so the team searches again from the belief
