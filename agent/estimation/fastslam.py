@@ -65,8 +65,8 @@ class SlamConfig:
     sigma_trans_floor_m: float = 0.002
     sigma_rot_floor_rad: float = math.radians(0.2)
     match: MatchConfig | None = field(default_factory=MatchConfig)  # None: odometry only
-    match_sigma_m: float = 0.01  # noise floor of a registered motion ...
-    match_sigma_per_m: float = 0.01
+    match_sigma_m: float = 0.01  # noise of a registered motion (it replaces the odometry) ...
+    match_sigma_per_m: float = 0.01  # ... per metre driven
     match_sigma_rad: float = math.radians(0.3)
     match_sigma_per_rad: float = 0.01  # ... per radian turned
     fit_cov_scale: float = 1.5  # the TLS covariance is optimistic for short segments
@@ -104,7 +104,9 @@ class SlamState:
     accumulated log likelihood that ranks particles (kept through resampling, as GMapping);
     ``lm_mu`` (P, M, 2) rho, alpha; ``lm_cov`` (P, M, 2, 2); ``lm_ends`` (P, M, 2, 2) segment
     ends in the world, m; ``lm_hits``/``lm_born`` (P, M) observation count and creation step;
-    ``pending`` (3,) odometry not yet applied (robot frame); ``step`` processed updates.
+    ``pending`` (3,) odometry not yet applied (robot frame); ``step`` processed updates;
+    ``history`` the ancestry for :func:`best_trajectory` (about 1 kB per call at 30
+    particles; ``keep_trajectory=False`` drops it).
     """
 
     config: SlamConfig
@@ -123,7 +125,7 @@ class SlamState:
     n_eff: float
     resampled: bool
     history: _History | None
-    ref: ScanRef | None = None  # the last processed scan, for registration
+    ref: ScanRef | None = None  # points of the last processed scans, for registration
 
     @property
     def n_particles(self) -> int:
@@ -304,35 +306,40 @@ def associate(
     cfg = state.config
     p = state.n_particles
     nz = len(z)
-    zhat = predict_line(state.lm_mu, poses[:, None, :])  # (P, M, 2)
-    t_rob = _along(state.lm_mu, poses[:, None, None, :2])[..., 0]  # (P, M)
-    t_ends = _along(state.lm_mu, state.lm_ends)  # (P, M, 2)
-    t_lo, t_hi = t_ends.min(-1), t_ends.max(-1)
+    # cheap dense pass over the used slots: facing the robot, segment within view range
+    m = int(state.n_slots.max()) if p else 0
+    mu = state.lm_mu[:, :m]
+    ca, sa = np.cos(mu[..., 1]), np.sin(mu[..., 1])
+    x, y = poses[:, 0, None], poses[:, 1, None]
+    rho_r = mu[..., 0] - x * ca - y * sa  # (P, m)
+    t_rob = -x * sa + y * ca
+    seg = state.lm_ends[:, :m]
+    t0 = -seg[..., 0, 0] * sa + seg[..., 0, 1] * ca
+    t1 = -seg[..., 1, 0] * sa + seg[..., 1, 1] * ca
+    t_lo, t_hi = np.minimum(t0, t1), np.maximum(t0, t1)
     off = np.maximum(np.maximum(t_lo - t_rob, t_rob - t_hi), 0.0)
-    near = state.lm_valid & (zhat[..., 0] > -0.2)
-    near &= zhat[..., 0] ** 2 + off**2 < cfg.view_range_m**2
+    near = state.lm_valid[:, :m] & (rho_r > -0.2) & (rho_r**2 + off**2 < cfg.view_range_m**2)
     pc, mc = np.nonzero(near)
     landmark = np.full((p, nz), -1, dtype=np.intp)
     matched = np.zeros((p, nz), dtype=bool)
     merge = np.zeros((0, 3), dtype=np.intp)
     if len(pc) and nz:
-        zc = zhat[pc, mc]  # (C, 2)
-        nu_r = z[None, :, 0] - zc[:, None, 0]
-        nu_a = wrap(z[None, :, 1] - zc[:, None, 1])
+        nu_r = z[None, :, 0] - rho_r[pc, mc][:, None]
+        nu_a = wrap(z[None, :, 1] - (mu[pc, mc, 1] - poses[pc, 2])[:, None])
         ci, ki = np.nonzero(
             (np.abs(nu_r) < cfg.coarse_gate_rho_m) & (np.abs(nu_a) < cfg.coarse_gate_alpha_rad)
         )
         if len(ci):
             tp, tm = pc[ci], mc[ci]
-            mu = state.lm_mu[tp, tm]
-            h, g = line_jacobians(mu, poses[tp])
+            mu_c = state.lm_mu[tp, tm]
+            h, g = line_jacobians(mu_c, poses[tp])
             cov_l = (h @ state.lm_cov[tp, tm] @ h.transpose(0, 2, 1)
                      + g @ pose_cov[tp] @ g.transpose(0, 2, 1) + r[ki])
             nu = np.stack((nu_r[ci, ki], nu_a[ci, ki]), -1)
             inv, det = _inv2(cov_l)
             d2 = np.einsum("ni,nij,nj->n", nu, inv, nu)
             ll = -0.5 * d2 - 0.5 * np.log(det) - _LOG_2PI
-            obs_t = _along(mu, _to_world(poses, ends)[tp, ki])  # (n, 2)
+            obs_t = _along(mu_c, _to_world(poses, ends)[tp, ki])  # (n, 2)
             gap = np.maximum(obs_t.min(-1) - t_hi[tp, tm], t_lo[tp, tm] - obs_t.max(-1))
             ok = (d2 < cfg.new_landmark_mahal2) & (gap < cfg.overlap_gap_m)
             tp, tm, ki, ll = tp[ok], tm[ok], ki[ok], ll[ok]

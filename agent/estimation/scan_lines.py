@@ -258,15 +258,16 @@ def _merge_collinear(
 class MatchConfig:
     """Point-to-line ICP of a scan on the last few scans (a laser-odometry front end)."""
 
-    max_iterations: int = 12
+    max_iterations: int = 10
     max_points: int = 180  # the scan is thinned to about this many points
     start_pair_m: float = 0.5  # pairing distance of the first iteration ...
-    end_pair_m: float = 0.1  # ... shrinking to this one
+    end_pair_m: float = 0.1  # ... shrinking to this one ...
+    shrink_iterations: int = 4  # ... after this many iterations
     normal_gap_m: float = 0.3  # neighbours further apart give no normal
     huber_m: float = 0.03  # residuals beyond this are down-weighted (clutter, moved objects)
     sigma_m: float = 0.02  # point-to-line noise assumed for the information matrix
     min_pairs: int = 30
-    converged_m: float = 1e-4
+    converged_m: float = 5e-4  # stop when a step moves less (m + rad)
     window: int = 10  # register on the points of this many previous scans (a local map)
     voxel_m: float = 0.05  # the local map keeps one point per cell of this size
 
@@ -335,8 +336,8 @@ def register_scans(
     x = init.astype(np.float64).copy()
     w_sig = 1.0 / config.sigma_m**2
     for it in range(config.max_iterations):
-        frac = it / max(config.max_iterations - 1, 1)
-        pair_m = config.start_pair_m + (config.end_pair_m - config.start_pair_m) * min(1.0, 2 * frac)
+        frac = min(1.0, it / config.shrink_iterations)
+        pair_m = config.start_pair_m + (config.end_pair_m - config.start_pair_m) * frac
         c, s = math.cos(x[2]), math.sin(x[2])
         q = points @ np.array([[c, s], [-s, c]]) + x[:2]
         dist, j = tree.query(q, distance_upper_bound=pair_m)
@@ -355,6 +356,7 @@ def register_scans(
         grad = jac.T @ (w * r) + prior_info @ dx
         step = -np.linalg.solve(info + prior_info, grad)
         x += step
-        if it > 2 and abs(step[0]) + abs(step[1]) + abs(step[2]) < config.converged_m:
+        if it >= config.shrink_iterations and (
+                abs(step[0]) + abs(step[1]) + abs(step[2]) < config.converged_m):
             break
     return x, info
