@@ -64,11 +64,13 @@ def default_data_dir() -> Path:
 
 @dataclass(frozen=True, slots=True)
 class Run:
-    """One SLAM run: final state, per-scan update times (s) and wall time."""
+    """One SLAM run: final state, per-scan update times (s; CPU time of this process, so
+    other processes on a shared machine do not inflate it, and wall time) and total wall."""
 
     state: SlamState
-    times_s: NDArray[np.float64]
-    wall_s: float
+    cpu_s: NDArray[np.float64]
+    wall_s: NDArray[np.float64]
+    total_s: float
 
 
 def run_slam(lasers: list[CarmenLaser], odom: NDArray[np.float64], config: SlamConfig,
@@ -77,18 +79,18 @@ def run_slam(lasers: list[CarmenLaser], odom: NDArray[np.float64], config: SlamC
     state = init_slam(config, Pose2(*map(float, odom[0])))
     rng = np.random.default_rng(seed)
     deltas = np.vstack((np.zeros(3), relative(odom[:-1], odom[1:])))
-    times = np.empty(len(lasers))
+    cpu, wall = np.empty(len(lasers)), np.empty(len(lasers))
     start = time.perf_counter()
     for i, (msg, d) in enumerate(zip(lasers, deltas, strict=True)):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         state = slam_update(state, Pose2(*map(float, d)), msg.scan, rng)
-        times[i] = time.perf_counter() - t
+        cpu[i], wall[i] = time.process_time() - c, time.perf_counter() - t
         if i % 50 == 0 or i == len(lasers) - 1:
             print(f"\r[{label}] scan {i + 1}/{len(lasers)}  "
-                  f"{np.median(times[: i + 1]) * 1e3:.1f} ms/scan median", end="",
+                  f"{np.median(cpu[: i + 1]) * 1e3:.1f} ms/scan median", end="",
                   file=sys.stderr, flush=True)
     print(file=sys.stderr)
-    return Run(state, times, time.perf_counter() - start)
+    return Run(state, cpu, wall, time.perf_counter() - start)
 
 
 def noisy_odometry(poses: NDArray[np.float64], rng: np.random.Generator) -> NDArray[np.float64]:
@@ -124,7 +126,7 @@ def bench_mit(data: Path, out: Path, config: SlamConfig, seed: int) -> Run:
     odom = np.array([[m.odom.x_m, m.odom.y_m, m.odom.theta_rad] for m in lasers])
     run = run_slam(lasers, odom, config, seed, f"mit {config.n_particles}p")
     png = save_map(lasers, best_trajectory(run.state)[1:], out, "mit-csail")
-    print(f"MIT CSAIL: {len(lasers)} scans in {run.wall_s:.1f} s; map {png}")
+    print(f"MIT CSAIL: {len(lasers)} scans in {run.total_s:.1f} s; map {png}")
     return run
 
 
@@ -144,7 +146,7 @@ def bench_intel(data: Path, out: Path, config: SlamConfig, seeds: list[int]) -> 
         run = run_slam(lasers, odom, config, seed, f"intel seed {seed}")
         traj = best_trajectory(run.state)[1:]
         rows += [(f"noisy odometry, seed {seed}", odom), (f"line FastSLAM, seed {seed}", traj)]
-        print(f"Intel seed {seed}: {run.wall_s:.1f} s, ATE vs GMapping trajectory "
+        print(f"Intel seed {seed}: {run.total_s:.1f} s, ATE vs GMapping trajectory "
               f"{ate(traj[:, :2], ref[:, :2]).rmse_m:.3f} m", file=sys.stderr)
         if seed == seeds[0]:
             save_map(lasers, traj, out, "intel")
@@ -168,15 +170,15 @@ def bench_timing(data: Path, config: SlamConfig, seed: int, n_scans: int | None,
     lasers = list(read_carmen(data / "slam" / "mit-csail" / "mit-csail.clf",
                               max_lasers=n_scans).lasers)
     odom = np.array([[m.odom.x_m, m.odom.y_m, m.odom.theta_rad] for m in lasers])
-    print(f"Update time per scan, MIT CSAIL, {len(lasers)} scans "
-          f"(line extraction + registration + filter), one process:")
+    print(f"Update time per scan, MIT CSAIL, {len(lasers)} scans (line extraction + "
+          f"registration + filter; process CPU time, wall-clock median in brackets):")
     for n in (30, 100):
         run = mit30 if (n == 30 and mit30 is not None and n_scans is None) else run_slam(
             lasers, odom, replace(config, n_particles=n), seed, f"timing {n}p")
         hist = sum(h.nbytes for h in _history_arrays(run.state))
-        print(f"  {n:>3} particles: median {np.median(run.times_s) * 1e3:.1f} ms, "
-              f"p99 {np.percentile(run.times_s, 99) * 1e3:.1f} ms, "
-              f"max {run.times_s.max() * 1e3:.1f} ms; particle arrays "
+        print(f"  {n:>3} particles: median {np.median(run.cpu_s) * 1e3:.1f} ms "
+              f"({np.median(run.wall_s) * 1e3:.1f}), p99 {np.percentile(run.cpu_s, 99) * 1e3:.1f} ms, "
+              f"max {run.cpu_s.max() * 1e3:.1f} ms; particle arrays "
               f"{run.state.nbytes() / 1e6:.1f} MB, trajectory history {hist / 1e6:.1f} MB, "
               f"landmarks/particle {run.state.lm_valid.sum(axis=1).mean():.0f}")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

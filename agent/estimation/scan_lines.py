@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from agent.core.types import BeamFlag, LaserScan
 
@@ -326,8 +327,6 @@ def register_scans(
     ICP with Huber weights; the odometry prior keeps it well posed in corridors. Returns
     the estimate and the information matrix (3, 3) of the scan alone (small along a
     corridor), or ``(init, None)`` when there are too few pairs."""
-    from scipy.spatial import cKDTree
-
     if len(ref.points) < config.min_pairs or len(points) < config.min_pairs:
         return init, None
     points = points[:: max(1, len(points) // config.max_points)]
