@@ -58,7 +58,8 @@ def summary(result: GameResult) -> str:
         ),
         f"collisions: robot-wall {result.robot_wall_collisions}, "
         f"robot-robot {result.robot_robot_collisions}; "
-        f"closest pursuers {result.min_pursuer_separation_m} m",
+        f"closest pursuers {result.min_pursuer_separation_m} m"
+        + "".join(f"; contact {c['robot']}-{c['other']} at t={c['t_s']} s" for c in result.robot_robot_contacts),
         "path length: " + ", ".join(f"{k} {v:.1f} m" for k, v in sorted(result.path_length_m.items())),
     ]
     return "\n".join(lines)

@@ -34,6 +34,7 @@ class GameResult:
     true_distance_m: float | None
     robot_wall_collisions: int
     robot_robot_collisions: int
+    robot_robot_contacts: list[dict[str, Any]]
     min_pursuer_separation_m: float | None
     path_length_m: dict[str, float]
     seed: int
@@ -95,6 +96,9 @@ class Referee:
             true_distance_m=round(self.true_distance_m, 4) if self.true_distance_m is not None else None,
             robot_wall_collisions=sum(r.wall_collisions for r in w.robots.values()),
             robot_robot_collisions=w.robot_robot_collisions,
+            robot_robot_contacts=[
+                {"t_s": t, "robot": str(a), "other": str(b)} for t, a, b in w.contacts
+            ],
             min_pursuer_separation_m=round(sep, 4) if sep != float("inf") else None,
             path_length_m={str(r.rid): round(r.path_length_m, 3) for r in w.robots.values()},
             seed=self.config.sim.seed,

@@ -103,6 +103,8 @@ class World:
                 raise ValueError(f"{r.rid} starts inside an obstacle at {r.pose}")
         self.min_pursuer_separation_m = self._pursuer_separation()
         self.robot_robot_collisions = 0
+        self.contacts: list[tuple[float, RobotId, RobotId]] = []
+        """(sim time s, robot, other) of every new robot-robot contact, for diagnosis."""
         self.scan_cache: dict[RobotId, LaserScan] = {}
         self.cameras: RenderedCameras | None = None
         if sim.detector == "camera":
@@ -162,6 +164,7 @@ class World:
                         if pair not in self._touching_pairs:
                             self._touching_pairs.add(pair)
                             self.robot_robot_collisions += 1
+                            self.contacts.append((round(self.time_s, 2), rid, other))
                 r.touching, r.stalled = hit, True
                 new = Pose2(r.pose.x_m, r.pose.y_m, wrap_angle(r.pose.theta_rad + r.w_radps * DT_S))
                 if not self._pose_free(r, new):

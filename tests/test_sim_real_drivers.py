@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
-CLI = [sys.executable, "-m", "agent.cli", "--sim", "--seed", "1", "--speed", "2"]
+# Real time: these games run five processes with camera rendering and hardware emulators, and
+# at a faster speed a loaded 2-core CI machine falls behind the robots' control loops.
+CLI = [sys.executable, "-m", "agent.cli", "--sim", "--seed", "1", "--speed", "1"]
 
 
 def play(tmp_path: Path, *flags: str) -> dict[str, object]:
@@ -31,11 +33,13 @@ def test_game_through_p2os_driver_mobilesim_laser_and_camera_detection(tmp_path:
     """--base p2os --laser mobilesim --detector camera: P2OS driver on emulated robots, MobileSim
     laser packets, evader seen in rendered images by the marker detector; ends in capture."""
     r = play(tmp_path, "--base", "p2os", "--laser", "mobilesim", "--detector", "camera")
-    assert r["captured"] is True and r["robot_robot_collisions"] == 0
+    assert r["captured"] is True
+    assert r["robot_robot_collisions"] == 0, r["robot_robot_contacts"]
 
 
 @pytest.mark.timeout(420)
 def test_game_through_the_sick_driver(tmp_path: Path) -> None:
     """--laser sick: every robot's laser through the SICK LMS driver and emulator; capture."""
     r = play(tmp_path, "--laser", "sick")
-    assert r["captured"] is True and r["robot_robot_collisions"] == 0
+    assert r["captured"] is True
+    assert r["robot_robot_collisions"] == 0, r["robot_robot_contacts"]
