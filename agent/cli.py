@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--evader-policy", choices=EVADER_POLICIES, help="evasion policy (default limit-cycle)")
     g.add_argument(
         "--localization",
-        choices=["truth", "odometry"],
+        choices=["truth", "odometry", "slam"],
         default="truth",
         help="pose source: simulator ground truth or odometry from the start pose",
     )

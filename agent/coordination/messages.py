@@ -10,15 +10,19 @@ Positions are in the team frame (``frame`` = ``"team"``), metres and radians.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 from typing import Any
 
 import msgpack
+import numpy as np
+from numpy.typing import NDArray
 
 from agent.core.types import Pose2, RobotId
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 1 << 20
+MAX_MAP_CELLS = 4096 * 4096  # a 200 m square at 5 cm; bounds the decompressed size
 
 
 class MessageError(ValueError):
@@ -82,7 +86,37 @@ class GameOver:
     distance_m: float | None = None
 
 
-Message = RobotState | EvaderReport | GameOver
+@dataclass(frozen=True, slots=True)
+class MapUpdate:
+    """A robot's SLAM occupancy map in the team frame (the whole map: small when compressed).
+
+    ``logodds`` is an int8 array (rows from the lowest y) of the occupancy log-odds times
+    :data:`MAP_LOGODDS_SCALE`; cell (row, col) has its lower-left corner at
+    (``origin_x_m + col * resolution_m``, ``origin_y_m + row * resolution_m``). On the wire
+    the array is zlib-compressed; corridors and rooms compress to a few tens of kB.
+    """
+
+    sender: RobotId
+    stamp_s: float
+    resolution_m: float
+    origin_x_m: float
+    origin_y_m: float
+    logodds: NDArray[np.int8]
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, MapUpdate)
+            and (self.sender, self.stamp_s, self.resolution_m, self.origin_x_m, self.origin_y_m)
+            == (other.sender, other.stamp_s, other.resolution_m, other.origin_x_m, other.origin_y_m)
+            and np.array_equal(self.logodds, other.logodds)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+MAP_LOGODDS_SCALE = 16.0  # int8 units per log-odds unit: +-127 covers the mapper's +-4 clamp
+
+Message = RobotState | EvaderReport | GameOver | MapUpdate
 _PHASES = ("search", "pursue", "flee", "hide", "idle", "stopped", "wander")
 _REASONS = ("capture", "timeout", "abort")
 
@@ -109,6 +143,16 @@ def encode(msg: Message, game: str) -> bytes:
             "cam": [msg.pan_rad, msg.fov_rad, msg.range_m],
             "seen": msg.seen,
             "cells": msg.cells_id,
+            "frame": "team",
+        }
+    elif isinstance(msg, MapUpdate):
+        h, w = msg.logodds.shape
+        body = {
+            "type": "map",
+            "res": msg.resolution_m,
+            "origin": [msg.origin_x_m, msg.origin_y_m],
+            "size": [w, h],
+            "cells": zlib.compress(np.ascontiguousarray(msg.logodds, dtype=np.int8).tobytes(), 6),
             "frame": "team",
         }
     else:
@@ -201,4 +245,34 @@ def decode(payload: bytes, game: str) -> Message:
             _robot(by, "by") if by is not None else None,
             _num(d, "dist") if dist is not None else None,
         )
+    if kind == "map":
+        return _decode_map(d, sender, t)
     raise MessageError(f"unknown message type {kind!r}")
+
+
+def _decode_map(d: dict[str, Any], sender: RobotId, t: float) -> MapUpdate:
+    res = _num(d, "res")
+    if not 0.005 <= res <= 1.0:
+        raise MessageError(f"map resolution {res} m is out of range")
+    ox, oy = _vec(d, "origin", 2)  # type: ignore[misc]
+    size = d.get("size")
+    if (
+        not isinstance(size, list)
+        or len(size) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+        or size[0] * size[1] > MAX_MAP_CELLS
+    ):
+        raise MessageError(f"field 'size' must be [width, height] within {MAX_MAP_CELLS} cells, got {size!r}")
+    w, h = size
+    packed = d.get("cells")
+    if not isinstance(packed, bytes):
+        raise MessageError("field 'cells' must be zlib-compressed bytes")
+    try:
+        z = zlib.decompressobj()
+        raw = z.decompress(packed, w * h + 1)  # bounded: never inflates more than the map
+    except zlib.error as e:
+        raise MessageError(f"map cells: {e}") from e
+    if len(raw) != w * h or not z.eof:
+        raise MessageError(f"map cells hold {len(raw)} bytes, expected {w * h}")
+    cells = np.frombuffer(raw, dtype=np.int8).reshape(h, w)
+    return MapUpdate(sender, t, res, ox, oy, cells)

@@ -28,10 +28,10 @@ import numpy as np
 
 from agent.config import Config
 from agent.coordination import belief as bel
-from agent.coordination import evasion, limit_cycle, policies
+from agent.coordination import evasion, limit_cycle, map_merge, policies
 from agent.coordination.belief import Belief, BeliefGrid, Frame
 from agent.coordination.limit_cycle import Avoidance, Mover
-from agent.coordination.messages import EvaderReport, GameOver, Message, RobotState
+from agent.coordination.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
 from agent.coordination.navigation import (
     FollowerConfig,
     PlanningGrid,
@@ -51,6 +51,8 @@ from agent.core.types import (
     Role,
     wrap_angle,
 )
+from agent.estimation.localization import SlamLocalizer, localize, start_localizer
+from agent.estimation.occupancy import LogOddsGrid
 from agent.maps.grid import OccupancyGrid
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
 
@@ -74,6 +76,9 @@ GIVE_WAY_LINE_M = 0.6
 BELIEF_VIZ_TICKS = 10
 ROLE_VIZ_TICKS = 5
 STRAIGHT_M = 6.0
+MAP_PERIOD_S = 2.0  # a pursuer shares its SLAM map this often (whole map, compressed)
+MAP_VIZ_TICKS = 20
+LOCALIZATIONS = ("truth", "odometry", "slam")
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,8 +106,8 @@ def build_context(
     seeds: list[Point] | None = None,
 ) -> AgentContext:
     """Precompute the planning graph and the belief cells (once per game, ~0.1 s)."""
-    if localization not in ("truth", "odometry"):
-        raise ValueError(f"localization must be 'truth' or 'odometry', got {localization!r}")
+    if localization not in LOCALIZATIONS:
+        raise ValueError(f"localization must be one of {', '.join(LOCALIZATIONS)}, got {localization!r}")
     g = config.game
     planner = build_planning_grid(
         grid,
@@ -138,6 +143,8 @@ class AgentState:
     ``published`` the state this robot last told the team (what its teammates decide from);
     ``fresh`` the peers heard from recently (refreshed every tick); ``front_clearance_m`` and
     ``front_side`` (+1 left, -1 right) where the laser's nearest return ahead limits the way.
+    ``localizer`` is the SLAM filter and map (``--localization slam``), ``peer_maps`` the
+    latest map each teammate shared and ``map_sent_s`` when this robot last shared its own.
     """
 
     ctx: AgentContext
@@ -169,6 +176,9 @@ class AgentState:
     game_over: GameOver | None = None
     camera_pan_rad: float = 0.0
     published: RobotState | None = None
+    localizer: SlamLocalizer | None = None
+    peer_maps: dict[RobotId, MapUpdate] = field(default_factory=dict)
+    map_sent_s: float = -math.inf
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,6 +209,8 @@ def initial_state(ctx: AgentContext) -> AgentState:
     state = AgentState(ctx=ctx)
     if ctx.me.role is Role.PURSUER:
         state.belief = bel.uniform(ctx.cells)
+    if ctx.localization == "slam":
+        state.localizer = start_localizer(ctx.start_pose)
     return state
 
 
@@ -209,7 +221,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     ctx = state.ctx
     log: list[tuple[str, str]] = []
     publish: list[Message] = []
-    state = _fold_odometry(state, inputs.odometry)
+    state = _fold_pose(state, inputs.odometry, inputs.scans)
     state = _fold_scans(state, inputs.scans)
     state, frames = _fold_messages(state, inputs.messages, now, log)
     state = _fold_lost(state, inputs.peers_lost, log)
@@ -260,6 +272,10 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     own = _own_state(state, now)
     state.published = own
     publish.append(own)
+    if _map_due(state, now):
+        assert state.localizer is not None
+        publish.append(map_merge.to_update(state.localizer.grid, ctx.me, now))
+        state.map_sent_s = now
     return state, Outputs(
         (v, w), tuple(publish), state.camera_pan_rad, _viz(state, before), tuple(log)
     )
@@ -268,16 +284,46 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
 # ---------------------------------------------------------------- input folding
 
 
-def _fold_odometry(state: AgentState, odom: tuple[Odometry, ...]) -> AgentState:
+def _fold_pose(
+    state: AgentState, odom: tuple[Odometry, ...], scans: tuple[LaserScan, ...]
+) -> AgentState:
+    """The pose in the team frame: SLAM (odometry and the newest scan into the filter),
+    ground truth where the simulator gives it, or odometry composed on the start pose."""
+    ctx = state.ctx
+    if state.localizer is not None:
+        seed = (ctx.seed, 1 if ctx.me.role is Role.PURSUER else 0, ctx.me.number)
+        state.localizer, pose = localize(state.localizer, odom, scans, seed)
+        if pose is not None:
+            state.pose = pose
+        return state
     if not odom:
         return state
     last = odom[-1]
-    if state.ctx.localization == "truth" and last.truth is not None:
-        pose = last.truth
+    if ctx.localization == "truth" and last.truth is not None:
+        state.pose = last.truth
     else:
-        pose = state.ctx.start_pose.compose(last.pose)
-    state.pose = pose
+        state.pose = ctx.start_pose.compose(last.pose)
     return state
+
+
+def _map_due(state: AgentState, now: float) -> bool:
+    """Pursuers share their SLAM map every :data:`MAP_PERIOD_S` once it holds a scan."""
+    loc = state.localizer
+    return (
+        loc is not None
+        and loc.scans > 0
+        and state.ctx.me.role is Role.PURSUER
+        and now - state.map_sent_s >= MAP_PERIOD_S
+    )
+
+
+def team_map(state: AgentState) -> LogOddsGrid | None:
+    """This robot's SLAM map merged with the latest maps its teammates shared (None without
+    SLAM)."""
+    if state.localizer is None:
+        return None
+    grids = [state.localizer.grid, *(map_merge.from_update(m) for _, m in sorted(state.peer_maps.items()))]
+    return map_merge.merge(grids, state.localizer.grid_config)
 
 
 def _fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
@@ -354,6 +400,7 @@ def _fold_messages(
         return state, []
     peers, seen = dict(state.peers), dict(state.peer_seen_s)
     sighting, over, lost = state.sighting, state.game_over, state.lost
+    maps = state.peer_maps
     frames: list[Frame] = []
     for m in msgs:
         if m.sender == state.ctx.me:
@@ -368,10 +415,13 @@ def _fold_messages(
             frames.append(_frame(m, state.ctx.cells))
             if m.position is not None and (sighting is None or m.stamp_s > sighting.stamp_s):
                 sighting = Sighting(m.position, m.stamp_s, m.sender, m.covariance)
+        elif isinstance(m, MapUpdate):
+            if m.sender.role is state.ctx.me.role and m.sender.role is Role.PURSUER:
+                maps = {**maps, m.sender: m}
         elif isinstance(m, GameOver) and over is None:
             over = m
             log.append(("INFO", f"game over ({m.reason}) announced by {m.sender}"))
-    state.peers, state.peer_seen_s, state.lost = peers, seen, lost
+    state.peers, state.peer_seen_s, state.lost, state.peer_maps = peers, seen, lost, maps
     state.sighting, state.game_over = sighting, over
     return state, frames
 
@@ -869,9 +919,21 @@ def _viz(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
         items.append(VizPoints(f"{base}/evader_estimate", estimate, 0.2, (255, 60, 60)))
     if state.belief is not None and state.tick % BELIEF_VIZ_TICKS == 1:
         items.append(_belief_image(state.ctx.cells, state.belief, f"{base}/belief"))
+    if state.localizer is not None and state.tick % MAP_VIZ_TICKS == 1:
+        merged = team_map(state)
+        assert merged is not None
+        items.append(_map_image(merged, f"{base}/slam_map"))
     if state.tick == 1:
         items.append(VizText("events", f"{me} started"))
     return tuple(items)
+
+
+def _map_image(grid: LogOddsGrid, path: str) -> VizGrid:
+    """Occupancy probability (0 free .. 255 occupied, unknown mid-grey)."""
+    p = 1.0 / (1.0 + np.exp(-grid.logodds.astype(np.float64)))
+    q = np.round(p * 255.0).astype(np.uint8)
+    h, w = q.shape
+    return VizGrid(path, q.tobytes(), w, h, grid.resolution_m, grid.origin_x_m, grid.origin_y_m, 1.0)
 
 
 def _belief_image(cells: BeliefGrid, belief: Belief, path: str) -> VizGrid:

@@ -84,6 +84,12 @@ class ZenohBus:
             )
             for topic in ("state", "evader")
         }
+        # maps are large and superseded by the next one: lower priority, never block the loop
+        self._pubs["map"] = session.declare_publisher(
+            keys.robot_topic(game, me, "map"),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.DATA,
+        )
         self._events = session.declare_publisher(
             keys.events(game),
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -92,7 +98,7 @@ class ZenohBus:
         )
         self._subs = [
             session.declare_subscriber(keys.all_robots_topic(game, t), self._on_sample)
-            for t in ("state", "evader")
+            for t in ("state", "evader", "map")
         ]
         self._subs.append(session.declare_subscriber(keys.events(game), self._on_sample))
         self._token = session.liveliness().declare_token(keys.alive(game, me))
@@ -131,6 +137,8 @@ class ZenohBus:
             self._pubs["state"].put(payload)
         elif isinstance(msg, EvaderReport):
             self._pubs["evader"].put(payload)
+        elif isinstance(msg, wire.MapUpdate):
+            self._pubs["map"].put(payload)
         elif isinstance(msg, GameOver):
             self._events.put(payload)
 

@@ -1,0 +1,76 @@
+"""SLAM as the agent's pose source (``--localization slam``): pure, deterministic.
+
+FastSLAM 2.0 with line landmarks (:mod:`agent.estimation.fastslam`) runs on every laser scan
+with the odometry increment since the previous scan; between scans the pose is the last SLAM
+pose composed with the odometry since. The log-odds occupancy grid is built from the scans at
+the best particle's poses. The SLAM frame starts at the robot's known start pose in the team
+frame, so poses and maps are in the team frame without merging (the DESIGN's known-start-pose
+mode). Randomness comes from a generator seeded by (seed, robot, scan count).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.core.types import LaserScan, Odometry, Pose2
+from agent.estimation.fastslam import SlamConfig, SlamState, best_pose, init_slam, slam_update
+from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid, integrate_scan
+
+
+@dataclass(frozen=True, slots=True)
+class SlamLocalizer:
+    """The filter, the grid and where the last processed scan was taken.
+
+    ``odom_at_scan`` is the odometric pose at the last processed scan (None before the first
+    odometry), ``pose_at_scan`` the SLAM pose there (team frame).
+    """
+
+    slam: SlamState
+    grid: LogOddsGrid
+    grid_config: GridConfig
+    odom_at_scan: Pose2 | None
+    pose_at_scan: Pose2
+    scans: int = 0
+
+
+AGENT_SLAM = SlamConfig(n_particles=30, keep_trajectory=False)
+"""The filter an agent runs: 30 particles (p99 update well inside the 200 ms scan period), no
+per-step ancestry (a game's trajectory is not needed, and it would grow without bound)."""
+
+
+def start_localizer(start: Pose2, config: SlamConfig = AGENT_SLAM, grid: GridConfig | None = None) -> SlamLocalizer:
+    """A localizer at the known start pose with an empty map whose cells lie on the team's
+    lattice (origin on multiples of the resolution), so the team's maps merge cell for cell."""
+    gcfg = grid or GridConfig()
+    res = gcfg.resolution_m
+    centre = Pose2(round(start.x_m / res) * res, round(start.y_m / res) * res, 0.0)
+    return SlamLocalizer(init_slam(config, start), empty_grid(gcfg, centre), gcfg, None, start)
+
+
+def localize(
+    loc: SlamLocalizer,
+    odometry: tuple[Odometry, ...],
+    scans: tuple[LaserScan, ...],
+    seed: tuple[int, ...],
+) -> tuple[SlamLocalizer, Pose2 | None]:
+    """Fold this tick's odometry and scans; returns the new localizer and the pose (None
+    until the first odometry). Only the newest scan of a tick is processed."""
+    if not odometry and loc.odom_at_scan is None:
+        return loc, None
+    odom = odometry[-1].pose if odometry else None
+    if loc.odom_at_scan is None:
+        assert odom is not None
+        loc = SlamLocalizer(loc.slam, loc.grid, loc.grid_config, odom, loc.pose_at_scan, loc.scans)
+    if scans and odom is not None:
+        delta = loc.odom_at_scan.inverse().compose(odom)  # type: ignore[union-attr]
+        rng = np.random.default_rng([*seed, loc.scans])
+        slam = slam_update(loc.slam, delta, scans[-1], rng)
+        pose = best_pose(slam)
+        grid = integrate_scan(loc.grid, scans[-1], pose, loc.grid_config)
+        loc = SlamLocalizer(slam, grid, loc.grid_config, odom, pose, loc.scans + 1)
+    if odom is None:
+        return loc, loc.pose_at_scan
+    assert loc.odom_at_scan is not None
+    return loc, loc.pose_at_scan.compose(loc.odom_at_scan.inverse().compose(odom))
