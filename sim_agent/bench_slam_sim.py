@@ -34,7 +34,8 @@ from numpy.typing import NDArray
 from agent.config import Config, SimConfig, load_config
 from agent.coordination.navigation import FollowerConfig, build_planning_grid, carrot_index, drive_to
 from agent.core.types import Pose2, RobotId, Role
-from agent.estimation.localization import localize, start_localizer
+from agent.estimation.fastslam import SlamConfig
+from agent.estimation.localization import AGENT_SLAM, localize, start_localizer
 from agent.maps.loader import BUILTIN_MAPS, load_map
 from sim_agent import scenario
 from sim_agent.lockstep import LockstepGame
@@ -101,7 +102,7 @@ class ExploreRun:
     stalls: int
 
 
-def explore(name: str, seed: int, duration_s: float) -> ExploreRun:
+def explore(name: str, seed: int, duration_s: float, slam: SlamConfig = AGENT_SLAM) -> ExploreRun:
     """One pursuer exploring ``name`` for ``duration_s``, steering by its SLAM pose."""
     cfg = Config(sim=SimConfig(seed=seed, pursuers=1))
     grid = load_map(map_spec(name), cfg.sim.map_resolution_m)
@@ -115,7 +116,7 @@ def explore(name: str, seed: int, duration_s: float) -> ExploreRun:
     reach = np.flatnonzero(planner.reachable.ravel()[planner.cell_of_node])
     follower = FollowerConfig()
     goals = np.random.default_rng([seed, 7])
-    loc = start_localizer(start)
+    loc = start_localizer(start, slam)
     pose, path = start, ()
     est: list[Pose2] = []
     odo_est: list[Pose2] = []

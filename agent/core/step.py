@@ -51,7 +51,7 @@ from agent.core.types import (
     Role,
     wrap_angle,
 )
-from agent.estimation.localization import SlamLocalizer, localize, start_localizer
+from agent.estimation.localization import SlamLocalizer, localize, mask_robots, start_localizer
 from agent.estimation.occupancy import LogOddsGrid
 from agent.maps.grid import OccupancyGrid
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
@@ -292,6 +292,11 @@ def _fold_pose(
     ctx = state.ctx
     if state.localizer is not None:
         seed = (ctx.seed, 1 if ctx.me.role is Role.PURSUER else 0, ctx.me.number)
+        if scans and state.pose is not None:
+            others = [(p.pose.x_m, p.pose.y_m) for p in state.peers.values()]
+            if state.sighting is not None:
+                others.append(state.sighting.position)
+            scans = (mask_robots(scans[-1], state.pose, others, ctx.config.robot.radius_m),)
         state.localizer, pose = localize(state.localizer, odom, scans, seed)
         if pose is not None:
             state.pose = pose

@@ -100,6 +100,7 @@ class BeamFlag(int, Enum):
     OK = 0
     NO_RETURN = 1
     DAZZLE = 2
+    ROBOT = 3  # set by the agent: the return is (probably) another robot, not the building
 
 
 @dataclass(frozen=True, slots=True)

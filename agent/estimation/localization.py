@@ -6,16 +6,21 @@ pose composed with the odometry since. The log-odds occupancy grid is built from
 the best particle's poses. The SLAM frame starts at the robot's known start pose in the team
 frame, so poses and maps are in the team frame without merging (the DESIGN's known-start-pose
 mode). Randomness comes from a generator seeded by (seed, robot, scan count).
+
+Other robots are not part of the building: a teammate driving ahead in a corridor would
+otherwise be the only feature along it, and scan registration would lock onto it (the
+follower "stands still"). :func:`mask_robots` flags the returns near every robot the agent
+knows of before the scan reaches the filter and the map.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.core.types import LaserScan, Odometry, Pose2
-from agent.estimation.fastslam import SlamConfig, SlamState, best_pose, init_slam, slam_update
+from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2
+from agent.estimation.fastslam import SlamConfig, SlamState, init_slam, mean_pose, slam_update
 from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid, integrate_scan
 
 
@@ -49,6 +54,30 @@ def start_localizer(start: Pose2, config: SlamConfig = AGENT_SLAM, grid: GridCon
     return SlamLocalizer(init_slam(config, start), empty_grid(gcfg, centre), gcfg, None, start)
 
 
+ROBOT_MASK_MARGIN_M = 0.2  # beyond the robot's radius: latency of the shared poses
+
+
+def mask_robots(scan: LaserScan, pose: Pose2, robots: list[tuple[float, float]], radius_m: float) -> LaserScan:
+    """``scan`` with the returns within ``radius_m`` + :data:`ROBOT_MASK_MARGIN_M` of any of
+    ``robots`` (team-frame positions; ``pose`` is the scanning robot's estimate) flagged
+    :attr:`BeamFlag.ROBOT`, so SLAM neither registers on them nor maps them."""
+    if not robots:
+        return scan
+    sensor = pose.compose(scan.mount)
+    b = scan.bearings_rad + sensor.theta_rad
+    x = sensor.x_m + scan.ranges_m * np.cos(b)
+    y = sensor.y_m + scan.ranges_m * np.sin(b)
+    r = np.asarray(robots, dtype=np.float64)
+    d2 = (x[:, None] - r[None, :, 0]) ** 2 + (y[:, None] - r[None, :, 1]) ** 2
+    near = (d2 < (radius_m + ROBOT_MASK_MARGIN_M) ** 2).any(axis=1)
+    flags = np.zeros(len(scan.ranges_m), np.uint8) if scan.flags is None else np.array(scan.flags)
+    if not (near & (flags == BeamFlag.OK)).any():
+        return scan
+    flags[near & (flags == BeamFlag.OK)] = BeamFlag.ROBOT
+    flags.flags.writeable = False
+    return replace(scan, flags=flags)
+
+
 def localize(
     loc: SlamLocalizer,
     odometry: tuple[Odometry, ...],
@@ -67,7 +96,7 @@ def localize(
         delta = loc.odom_at_scan.inverse().compose(odom)  # type: ignore[union-attr]
         rng = np.random.default_rng([*seed, loc.scans])
         slam = slam_update(loc.slam, delta, scans[-1], rng)
-        pose = best_pose(slam)
+        pose = mean_pose(slam)
         grid = integrate_scan(loc.grid, scans[-1], pose, loc.grid_config)
         loc = SlamLocalizer(slam, grid, loc.grid_config, odom, pose, loc.scans + 1)
     if odom is None:
