@@ -78,9 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--evader-policy", choices=EVADER_POLICIES, help="evasion policy (default limit-cycle)")
     g.add_argument(
         "--localization",
-        choices=["truth", "odometry", "slam"],
-        default="truth",
-        help="pose source: simulator ground truth or odometry from the start pose",
+        choices=["slam", "odometry", "truth"],
+        default="slam",
+        help="pose source: SLAM (FastSLAM with line landmarks on laser and odometry; the "
+        "default), odometry alone from the start pose, or ground truth (simulator or MobileSim "
+        "only), for comparisons",
     )
     g.add_argument("--result-json", type=Path, help="write the game's result as JSON here")
     g = p.add_argument_group("drivers")
@@ -184,6 +186,9 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error("--camera is for robot mode; with --sim use --detector camera")
     if not args.sim and args.role is None:
         p.error("give --sim for a simulated game, or --role and --id to run one robot's agent")
+    if not args.sim and args.localization == "slam" and not args.laser:
+        p.error("--localization slam needs a laser (--laser mobilesim or a SICK port); "
+                "without one use --localization odometry")
     if args.pursuers is not None and args.pursuers < 1:
         p.error("--pursuers must be at least 1")
     if args.max_time is not None and args.max_time <= 0:

@@ -92,7 +92,7 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
         if opened is not None:
             log_map(opened[0], grid)
             viz = RerunViz(opened[0], time_name="robot_time")
-        ctx = build_context(me, config, grid, start, "truth" if truth else "odometry", config.sim.seed)
+        ctx = build_context(me, config, grid, start, args.localization, config.sim.seed)
         runner = AgentRunner(initial_state(ctx), base, laser, camera, bus, viz)
         run_realtime(runner, config.game.period_s, stop)
         return 0

@@ -90,5 +90,6 @@ def test_lockstep_writes_the_result_json(tmp_path: Path) -> None:
 def test_missing_robot_port_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     """Robot mode on a port that does not exist exits 2 and names the port."""
     port = str(tmp_path / "ttyPIONEER")
-    assert main(["--role", "pursuer", "--id", "1", "--base", port, "--no-multicast-scouting"]) == 2
+    argv = ["--role", "pursuer", "--id", "1", "--base", port, "--laser", "mobilesim", "--no-multicast-scouting"]
+    assert main(argv) == 2
     assert "ttyPIONEER" in capsys.readouterr().err

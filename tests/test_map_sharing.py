@@ -112,3 +112,34 @@ def test_slam_game_captures_and_the_team_map_covers_both_pursuers() -> None:
     occupied = int((merged.logodds > 0.5).sum())
     own = int((g.runners[P1].state.localizer.grid.logodds > 0.5).sum())  # type: ignore[union-attr]
     assert occupied > own
+
+
+@pytest.mark.timeout(60)
+def test_maps_travel_between_two_zenoh_buses_on_loopback() -> None:
+    """A MapUpdate published on one bus arrives intact on another (tcp on 127.0.0.1,
+    multicast scouting off)."""
+    import socket
+    import time
+
+    import zenoh
+
+    from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    a = ZenohBus(zenoh.open(make_zenoh_config(listen=[ep], no_multicast_scouting=True)), "m1", P1)
+    b = ZenohBus(zenoh.open(make_zenoh_config(connect=[ep], no_multicast_scouting=True)), "m1", P2)
+    try:
+        rng = np.random.default_rng(1)
+        msg = map_merge.to_update(grid(rng.uniform(-4, 4, (400, 600)).round().tolist(), 0.0, 0.0), P2, 4.0)
+        got: list[MapUpdate] = []
+        deadline = time.monotonic() + 20.0
+        while not got and time.monotonic() < deadline:
+            b.publish(msg)
+            time.sleep(0.2)
+            got = [m for m in a.drain().messages if isinstance(m, MapUpdate)]
+        assert got and got[0] == msg
+    finally:
+        a.close()
+        b.close()

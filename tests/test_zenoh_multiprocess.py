@@ -85,7 +85,7 @@ def test_multiprocess_game_ends_in_capture(tmp_path: Path) -> None:
     """`pe-agent --sim` (world + 3 agent processes over Zenoh) ends in capture, exit code 0."""
     out = tmp_path / "result.json"
     proc = subprocess.run(
-        [*CLI, "--sim", "--seed", "1", "--speed", "4", "--result-json", str(out)],
+        [*CLI, "--sim", "--seed", "1", "--speed", "2", "--result-json", str(out)],
         env=ENV,
         capture_output=True,
         text=True,
@@ -93,7 +93,8 @@ def test_multiprocess_game_ends_in_capture(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())
-    assert r["captured"] is True and r["robot_robot_collisions"] == 0
+    assert r["captured"] is True
+    assert r["robot_robot_collisions"] == 0, r["robot_robot_contacts"]
     assert "CAPTURED" in proc.stdout
 
 
