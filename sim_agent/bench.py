@@ -1,8 +1,9 @@
 """Platform benchmark: ``python -m sim_agent.bench``.
 
 Prints, for the default game (2 pursuers, 1 evader, built-in corridor map):
-  * lock-step real-time factor (simulated s per wall s, one process, one core);
-  * agent step time, median and p99 (the pure core only, over every tick of every agent);
+  * lock-step real-time factor (simulated s per wall s, one process, one core) and agent step
+    time, median and p99 (the pure core only, over every tick of every agent), with ground-truth
+    poses (the coordination alone) and with every robot running SLAM;
   * one-way message latency between two agent processes over Zenoh on loopback;
   * peak RSS of one agent process in a multi-process game, without Rerun;
   * capture rate and median capture time over N seeds (lock-step, on both cores).
@@ -45,9 +46,9 @@ bus.close()
 """
 
 
-def _game(seed: int, max_time_s: float = 300.0) -> dict[str, object]:
+def _game(seed: int, max_time_s: float = 300.0, localization: str = "truth") -> dict[str, object]:
     cfg = load_config(None, sim={"seed": seed}, game={"max_time_s": max_time_s})
-    game = LockstepGame(cfg)
+    game = LockstepGame(cfg, localization=localization)
     t0 = time.perf_counter()
     result = asdict(game.run())
     result["wall_s"] = time.perf_counter() - t0
@@ -55,16 +56,17 @@ def _game(seed: int, max_time_s: float = 300.0) -> dict[str, object]:
     return result
 
 
-def lockstep_speed(seed: int) -> None:
-    r = _game(seed)
+def lockstep_speed(seed: int, localization: str) -> None:
+    r = _game(seed, localization=localization)
     steps = np.asarray(r["steps_s"]) * 1e3
     rtf = float(r["sim_time_s"]) / float(r["wall_s"])  # type: ignore[arg-type]
     print(
-        f"lock-step default game (seed {seed}): {r['sim_time_s']:.1f} sim s in {r['wall_s']:.2f} wall s "
-        f"-> real-time factor {rtf:.1f}x (target >= 50x)"
+        f"lock-step default game (seed {seed}, localization {localization}): {r['sim_time_s']:.1f} sim s "
+        f"in {r['wall_s']:.2f} wall s -> real-time factor {rtf:.1f}x"
+        + (" (target >= 50x)" if localization == "truth" else "")
     )
     print(
-        f"agent step time over {len(steps)} ticks: median {np.median(steps):.3f} ms, "
+        f"  agent step time over {len(steps)} ticks: median {np.median(steps):.3f} ms, "
         f"p99 {np.percentile(steps, 99):.3f} ms, max {steps.max():.2f} ms (target p99 <= 10 ms)"
     )
 
@@ -202,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     if "speed" not in args.skip:
-        lockstep_speed(1)
+        lockstep_speed(1, "truth")  # the platform's figure: coordination without estimation
+        lockstep_speed(1, "slam")  # every robot running SLAM (the default pose source)
     if "latency" not in args.skip:
         message_latency(args.messages)
     if "memory" not in args.skip:

@@ -45,6 +45,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MAPS = ("corridor", "aria/AMROffice.map", "aria/office.map")
 GOAL_MIN_M = 3.0  # exploration goals are at least this far (straight line) from the robot
 SAFE_STOP_M = 0.45  # the explorer stops when a laser return ahead is nearer than this
+BACK_UP_STEPS = 8  # after touching a wall the explorer backs off this many 100 ms steps
 
 
 def map_spec(name: str) -> str:
@@ -123,6 +124,7 @@ def explore(name: str, seed: int, duration_s: float, slam: SlamConfig = AGENT_SL
     truth: list[Pose2] = []
     cpu: list[float] = []
     v_max = cfg.game.pursuer_speed_mps
+    backing = 0
     for _ in range(round(duration_s / DT_S)):
         world.step()
         odo = world.odometry(rid)
@@ -135,7 +137,15 @@ def explore(name: str, seed: int, duration_s: float, slam: SlamConfig = AGENT_SL
         est.append(pose)
         odo_est.append(start.compose(odo.pose))
         truth.append(world.robots[rid].pose)
-        if not path or math.dist((pose.x_m, pose.y_m), path[-1]) < 0.5 or odo.stalled:
+        if odo.stalled:
+            backing = BACK_UP_STEPS
+        if backing:
+            backing -= 1
+            world.command(rid, -0.15, 0.0)
+            if not backing:
+                path = _next_path(planner, reach, goals, pose)
+            continue
+        if not path or math.dist((pose.x_m, pose.y_m), path[-1]) < 0.5:
             path = _next_path(planner, reach, goals, pose)
         if not path:
             world.command(rid, 0.0, 0.5)
