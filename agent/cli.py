@@ -84,6 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
         "default), odometry alone from the start pose, or ground truth (simulator or MobileSim "
         "only), for comparisons",
     )
+    g.add_argument(
+        "--save-map",
+        type=Path,
+        metavar="PATH.yaml",
+        help="when the agent stops, write its SLAM team map (own map merged with the ones its "
+        "teammates shared) as a ROS map, PATH.yaml + PATH.pgm; with --sim every pursuer writes "
+        "PATH.pursuerN.yaml",
+    )
     g.add_argument("--result-json", type=Path, help="write the game's result as JSON here")
     g = p.add_argument_group("drivers")
     g.add_argument(

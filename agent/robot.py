@@ -28,7 +28,7 @@ from agent.drivers.p2os import MobileSimLaser, P2osBase
 from agent.drivers.ptz_camera import AuxControlLine, PtzCameraConfig, PtzCameraDriver
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.maps.loader import load_map
-from agent.runtime import AgentRunner, run_realtime
+from agent.runtime import AgentRunner, map_path_for, run_realtime, save_team_map
 from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
 from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
 
@@ -99,6 +99,8 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
     finally:
         if runner is not None:
             runner.close()
+            if args.save_map is not None:
+                save_team_map(runner.state, map_path_for(args.save_map, me, several=False))
         else:
             for d in (camera, laser, base):
                 if d is not None:

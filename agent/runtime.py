@@ -13,15 +13,40 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 from agent.coordination.messages import Message
-from agent.core.step import AgentState, Inputs, Outputs, step
+from agent.core.step import AgentState, Inputs, Outputs, step, team_map
 from agent.core.types import RobotId
 from agent.drivers.base import BaseDriver, CameraDriver, LaserDriver
 from agent.viz.events import VizItem
 
 log = logging.getLogger(__name__)
+
+
+def save_team_map(state: AgentState, yaml_path: Path) -> Path | None:
+    """Write the agent's SLAM team map (its own merged with its teammates') as a ROS map
+    (``.yaml`` + ``.pgm``); None when the agent ran without SLAM."""
+    from agent.estimation.occupancy import to_occupancy_grid
+    from agent.maps.ros import save_ros_map
+
+    merged = team_map(state)
+    if merged is None:
+        return None
+    yaml_path.parent.mkdir(parents=True, exist_ok=True)
+    me = state.ctx.me
+    out = save_ros_map(to_occupancy_grid(merged, name=f"{me.role.value}{me.number}"), yaml_path)
+    log.warning("%s: SLAM team map written to %s", me, out)
+    return out
+
+
+def map_path_for(path: Path, me: RobotId, several: bool) -> Path:
+    """Where one robot writes ``--save-map PATH``: PATH itself for a single agent, else
+    ``PATH-stem.pursuerN.yaml`` so the robots of one game do not overwrite each other."""
+    if not several:
+        return path.with_suffix(".yaml")
+    return path.with_name(f"{path.stem}.{me.role.value}{me.number}.yaml")
 
 
 @dataclass(slots=True)

@@ -12,6 +12,7 @@ import logging
 import queue
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
@@ -23,7 +24,7 @@ from agent.drivers.base import BaseDriver, LaserDriver
 from agent.drivers.p2os import MobileSimLaser, P2osBase
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.maps.loader import load_map
-from agent.runtime import AgentRunner, Visualizer
+from agent.runtime import AgentRunner, Visualizer, save_team_map
 from agent.transport.zenoh_bus import ZenohBus
 from sim_agent.sensor_frames import FrameError, SensorFrame, decode_frame, encode_command
 from sim_agent.sim_drivers import RobotIO, SimBase, SimCamera, SimLaser
@@ -43,8 +44,10 @@ def run_sim_agent(
     stop: threading.Event,
     localization: str = "truth",
     viz: Visualizer | None = None,
+    save_map: Path | None = None,
 ) -> int:
-    """Run until the game is over (0), the world goes silent (1) or ``stop`` is set (0)."""
+    """Run until the game is over (0), the world goes silent (1) or ``stop`` is set (0);
+    then write the SLAM team map to ``save_map``, if given."""
     game = config.game.game_id
     frames: queue.Queue[SensorFrame] = queue.Queue(maxsize=FRAME_QUEUE)
     bad = 0
@@ -112,6 +115,8 @@ def run_sim_agent(
         if runner is not None:
             log.info("%s: %d ticks, bus invalid=%d", me, len(runner.step_times_s), bus.invalid)
             runner.close()
+            if save_map is not None:
+                save_team_map(runner.state, save_map)
         else:
             bus.close()
         sub.undeclare()

@@ -23,7 +23,7 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -118,7 +118,8 @@ def explore(name: str, seed: int, duration_s: float, slam: SlamConfig = AGENT_SL
     follower = FollowerConfig()
     goals = np.random.default_rng([seed, 7])
     loc = start_localizer(start, slam)
-    pose, path = start, ()
+    pose = start
+    path: tuple[tuple[float, float], ...] = ()
     est: list[Pose2] = []
     odo_est: list[Pose2] = []
     truth: list[Pose2] = []
@@ -259,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=3, help="exploration seeds per map (default 3)")
     p.add_argument("--games", type=int, default=3,
                    help="game seeds per map and localization (default 3; 0 skips the games)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="parallel runs (default: all cores)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
+                   help="parallel runs (default: all cores)")
     args = p.parse_args(argv)
     missing = [m for m in args.maps if m not in BUILTIN_MAPS and not Path(map_spec(m)).exists()]
     if missing:
@@ -271,10 +273,9 @@ def main(argv: list[str] | None = None) -> int:
         ex = [pool.submit(explore, m, s, args.duration) for m in args.maps for s in range(args.seeds)]
         gm = [pool.submit(game, m, s, loc) for m in args.maps for s in range(args.games)
               for loc in ("slam", "odometry")]
-        done = 0
-        for f in [*ex, *gm]:
+        futures: list[Future[Any]] = [*ex, *gm]
+        for done, f in enumerate(futures, 1):
             f.result()
-            done += 1
             print(f"\r  runs {done}/{len(ex) + len(gm)}  {time.perf_counter() - t0:.0f} s", end="",
                   file=sys.stderr, flush=True)
     print(file=sys.stderr)

@@ -15,6 +15,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -27,9 +28,9 @@ import zenoh
 
 from agent.config import Config
 from agent.coordination import keys
-from agent.core.types import RobotId
+from agent.core.types import RobotId, Role
 from agent.maps.loader import load_map
-from agent.runtime import Visualizer
+from agent.runtime import Visualizer, map_path_for, save_team_map
 from agent.transport.zenoh_bus import make_zenoh_config
 from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
 from sim_agent import scenario
@@ -59,7 +60,9 @@ def summary(result: GameResult) -> str:
         f"collisions: robot-wall {result.robot_wall_collisions}, "
         f"robot-robot {result.robot_robot_collisions}; "
         f"closest pursuers {result.min_pursuer_separation_m} m"
-        + "".join(f"; contact {c['robot']}-{c['other']} at t={c['t_s']} s" for c in result.robot_robot_contacts),
+        + "".join(
+            f"; contact {c['robot']}-{c['other']} at t={c['t_s']} s" for c in result.robot_robot_contacts
+        ),
         "path length: " + ", ".join(f"{k} {v:.1f} m" for k, v in sorted(result.path_length_m.items())),
     ]
     return "\n".join(lines)
@@ -133,6 +136,10 @@ def run_lockstep(config: Config, args: argparse.Namespace) -> int:
     result = game.run(progress)
     printer.done()
     result.extra["wall_time_s"] = round(time.perf_counter() - t0, 3)
+    if args.save_map is not None:
+        for rid, runner in sorted(game.runners.items()):
+            if rid.role is Role.PURSUER:
+                save_team_map(runner.state, map_path_for(args.save_map, rid, several=True))
     if viz is not None:
         viz.close()
     return _finish(result, args)
@@ -213,7 +220,8 @@ def run_agent(config: Config, args: argparse.Namespace, me: RobotId) -> int:
     if opened is not None:
         viz = RerunViz(opened[0])
     session = _session(config, args)
-    return run_sim_agent(config, me, session, stop, args.localization, viz)
+    save = map_path_for(args.save_map, me, several=False) if args.save_map is not None else None
+    return run_sim_agent(config, me, session, stop, args.localization, viz, save)
 
 
 def _free_port() -> int:
@@ -283,18 +291,12 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
         viewer_args = ["--connect-viewer", url]
     elif args.save:
         viewer_args = ["--save", str(args.save)]
-    result_path = args.result_json or Path(os.environ.get("TMPDIR", "/tmp")) / f"pe-agent-{game}.json"
+    # the world also writes the result to a file, in case its last status is missed
+    scratch = tempfile.TemporaryDirectory(prefix="pe-agent-")
+    result_path = args.result_json or Path(scratch.name) / "result.json"
     procs: dict[str, subprocess.Popen[bytes]] = {}
-    world_cmd = [
-        *exe,
-        *common,
-        "--world-only",
-        "--listen",
-        seed_ep,
-        "--result-json",
-        str(result_path),
-        *viewer_args,
-    ]
+    world_cmd = [*exe, *common, "--world-only", "--listen", seed_ep, "--result-json", str(result_path),
+                 *viewer_args]
     procs["world"] = subprocess.Popen(world_cmd)
     for rid in scenario.team(config.sim.pursuers):
         cmd = [
@@ -310,13 +312,16 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
             "tcp/127.0.0.1:0",
             *viewer_args,
         ]
+        if args.save_map is not None and rid.role is Role.PURSUER:
+            cmd += ["--save-map", str(map_path_for(args.save_map, rid, several=True))]
         procs[str(rid)] = subprocess.Popen(cmd)
     print(f"pe-agent: game {game}: world + {len(procs) - 1} agents on {seed_ep}", file=sys.stderr)
     stop = _stop_on_signals()
     try:
-        final = _watch(config, args, game, seed_ep, procs, stop)
+        final = _watch(config, args, seed_ep, procs, stop, Path(result_path))
     finally:
         _end_children(procs)
+        scratch.cleanup()
         if opened is not None:
             opened[0].flush(timeout_sec=2.0)
     if final is None:
@@ -332,10 +337,10 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
 def _watch(
     config: Config,
     args: argparse.Namespace,
-    game: str,
     seed_ep: str,
     procs: dict[str, subprocess.Popen[bytes]],
     stop: threading.Event,
+    result_path: Path,
 ) -> str | None:
     """Follow the world's status until it reports a result (returned as JSON text)."""
     conf = make_zenoh_config(config.zenoh, connect=[seed_ep], no_multicast_scouting=True)
@@ -354,7 +359,7 @@ def _watch(
             if d.get("result"):
                 got.set()
 
-    sub = session.declare_subscriber(keys.sim_status(game), on_status)
+    sub = session.declare_subscriber(keys.sim_status(config.game.game_id), on_status)
     printer = _Printer()
     deadline_wall = time.monotonic() + STARTUP_TIMEOUT_S + config.game.max_time_s / config.sim.speed * 3 + 60
     try:
@@ -379,9 +384,8 @@ def _watch(
     if latest.get("result"):
         return str(latest["result"])
     # the status may have been missed; the world also wrote the result file
-    path = args.result_json or Path(os.environ.get("TMPDIR", "/tmp")) / f"pe-agent-{game}.json"
     procs["world"].wait(timeout=10)
-    return Path(path).read_text() if Path(path).is_file() else None
+    return result_path.read_text() if result_path.is_file() else None
 
 
 def _end_children(procs: dict[str, subprocess.Popen[bytes]], grace_s: float = 5.0) -> None:

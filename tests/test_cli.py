@@ -90,6 +90,28 @@ def test_lockstep_writes_the_result_json(tmp_path: Path) -> None:
 def test_missing_robot_port_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     """Robot mode on a port that does not exist exits 2 and names the port."""
     port = str(tmp_path / "ttyPIONEER")
-    argv = ["--role", "pursuer", "--id", "1", "--base", port, "--laser", "mobilesim", "--no-multicast-scouting"]
+    argv = ["--role", "pursuer", "--id", "1", "--base", port, "--laser", "mobilesim",
+            "--no-multicast-scouting"]
     assert main(argv) == 2
     assert "ttyPIONEER" in capsys.readouterr().err
+
+
+def test_save_map_writes_each_pursuers_slam_team_map_as_a_ros_map(tmp_path: Path) -> None:
+    """--save-map after a short lock-step game: one ROS map per pursuer that loads back, with
+    walls and free space where the corridor is (the start of pursuer 1 is free)."""
+    from agent.maps.grid import FREE, OCCUPIED
+    from agent.maps.loader import load_map
+    from agent.maps.ros import load_ros_map
+
+    argv = ["--sim", "--lockstep", "--seed", "3", "--max-time", "15", "--save-map", str(tmp_path / "m.yaml")]
+    code = main(argv)
+    assert code in (0, 1)
+    written = sorted(p.name for p in tmp_path.iterdir())
+    assert written == ["m.pursuer1.pgm", "m.pursuer1.yaml", "m.pursuer2.pgm", "m.pursuer2.yaml"]
+    grid = load_ros_map(tmp_path / "m.pursuer1.yaml")
+    home = load_map("corridor").pose("pursuer1")
+    assert home is not None
+    col = int((home.x_m - grid.origin_x_m) / grid.resolution_m)
+    row = int((home.y_m - grid.origin_y_m) / grid.resolution_m)
+    assert grid.data[row, col] == FREE
+    assert (grid.data == OCCUPIED).sum() > 200 and (grid.data == FREE).sum() > 2000

@@ -26,7 +26,8 @@ P1 = RobotId(Role.PURSUER, 1)
 @pytest.mark.timeout(120)
 def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
     """`pe-agent --role pursuer --id 1 --base socket://... --laser mobilesim` searches without
-    hitting walls, localising by SLAM on the driver's odometry and MobileSim laser; SIGINT leaves the robot stopped with its motors disabled."""
+    hitting walls, localising by SLAM on the driver's odometry and MobileSim laser; SIGINT
+    leaves the robot stopped with its motors disabled."""
     cfg = load_config(None)
     grid = load_map("corridor")
     home = grid.pose("pursuer1")

@@ -45,7 +45,9 @@ AGENT_SLAM = SlamConfig(n_particles=30, keep_trajectory=False)
 per-step ancestry (a game's trajectory is not needed, and it would grow without bound)."""
 
 
-def start_localizer(start: Pose2, config: SlamConfig = AGENT_SLAM, grid: GridConfig | None = None) -> SlamLocalizer:
+def start_localizer(
+    start: Pose2, config: SlamConfig = AGENT_SLAM, grid: GridConfig | None = None
+) -> SlamLocalizer:
     """A localizer at the known start pose with an empty map whose cells lie on the team's
     lattice (origin on multiples of the resolution), so the team's maps merge cell for cell."""
     gcfg = grid or GridConfig()
@@ -57,7 +59,9 @@ def start_localizer(start: Pose2, config: SlamConfig = AGENT_SLAM, grid: GridCon
 ROBOT_MASK_MARGIN_M = 0.2  # beyond the robot's radius: latency of the shared poses
 
 
-def mask_robots(scan: LaserScan, pose: Pose2, robots: list[tuple[float, float]], radius_m: float) -> LaserScan:
+def mask_robots(
+    scan: LaserScan, pose: Pose2, robots: list[tuple[float, float]], radius_m: float
+) -> LaserScan:
     """``scan`` with the returns within ``radius_m`` + :data:`ROBOT_MASK_MARGIN_M` of any of
     ``robots`` (team-frame positions; ``pose`` is the scanning robot's estimate) flagged
     :attr:`BeamFlag.ROBOT`, so SLAM neither registers on them nor maps them."""
