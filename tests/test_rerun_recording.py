@@ -22,7 +22,8 @@ def verify(path: Path) -> None:
     exe = str(RERUN) if RERUN.exists() else "rerun"
     out = subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    for entity in ("/world/map", "/world/truth/robots", "/world/agents/pursuer1", "/world/agents/evader0"):
+    for entity in ("/world/map", "/world/truth/robots", "/world/agents/pursuer1", "/world/agents/evader0",
+                   "/world/agents/pursuer1/belief/cells", "/world/agents/pursuer1/slam_map/cells"):
         assert entity in out.stdout, f"{entity} missing from the recording"
 
 
@@ -46,3 +47,17 @@ def test_multiprocess_game_merges_every_process_into_one_recording(tmp_path: Pat
     assert proc.returncode in (0, 1), proc.stderr[-2000:]
     verify(rrd)
     assert not list(tmp_path.glob("team.*.rrd")), "the parts should have been merged away"
+
+
+def test_grid_items_become_rgba_images_that_keep_the_map_visible() -> None:
+    """Belief: transparent where zero, opaque red-orange at the maximum; SLAM occupancy:
+    unknown cells transparent, free white, occupied black."""
+    from agent.viz.events import VizGrid
+    from agent.viz.rerun_viz import grid_rgba
+
+    heat = grid_rgba(VizGrid("b", bytes([0, 128, 255, 0]), 2, 2, 0.2, 0.0, 0.0))
+    assert heat.shape == (2, 2, 4) and heat[0, 0, 3] == 0 and heat[1, 0, 3] == 255
+    occ = grid_rgba(VizGrid("m", bytes([0, 128, 255, 200]), 2, 2, 0.05, 0.0, 0.0, 1.0, "occupancy"))
+    assert occ[0, 0].tolist() == [255, 255, 255, 255]  # free
+    assert occ[0, 1, 3] == 0  # unknown
+    assert occ[1, 0].tolist() == [0, 0, 0, 255]  # occupied

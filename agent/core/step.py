@@ -938,7 +938,8 @@ def _map_image(grid: LogOddsGrid, path: str) -> VizGrid:
     p = 1.0 / (1.0 + np.exp(-grid.logodds.astype(np.float64)))
     q = np.round(p * 255.0).astype(np.uint8)
     h, w = q.shape
-    return VizGrid(path, q.tobytes(), w, h, grid.resolution_m, grid.origin_x_m, grid.origin_y_m, 1.0)
+    return VizGrid(path, q.tobytes(), w, h, grid.resolution_m, grid.origin_x_m, grid.origin_y_m, 1.0,
+                   "occupancy")
 
 
 def _belief_image(cells: BeliefGrid, belief: Belief, path: str) -> VizGrid:

@@ -47,7 +47,9 @@ class VizGrid:
     covers the square of side ``resolution_m`` whose lower-left corner is
     (``origin_x_m + col * resolution_m``, ``origin_y_m + row * resolution_m``). Values are
     0..255 on a linear scale of ``0..max_value`` (probability per cell for the belief), so
-    the item stays small, hashable and comparable.
+    the item stays small, hashable and comparable. ``style`` says how to draw it: ``heat``
+    (transparent to red by value, over the map) or ``occupancy`` (occupancy probability:
+    white free, black occupied, unknown transparent).
     """
 
     path: str
@@ -58,6 +60,7 @@ class VizGrid:
     origin_x_m: float
     origin_y_m: float
     max_value: float = 1.0
+    style: str = "heat"
 
 
 VizItem = VizPoints | VizLines | VizText | VizScalar | VizGrid

@@ -17,7 +17,7 @@ import numpy as np
 import rerun as rr
 
 from agent.maps.grid import OccupancyGrid
-from agent.viz.events import VizItem, VizLines, VizPoints, VizScalar, VizText
+from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizScalar, VizText
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +79,18 @@ def log_map(rec: rr.RecordingStream, grid: OccupancyGrid, path: str = "world/map
     rec.log(f"{path}/cells", rr.SegmentationImage(classes, draw_order=-10.0), static=True)
 
 
+def grid_rgba(g: VizGrid) -> np.ndarray:
+    """(height, width, 4) RGBA image of a grid item, row 0 at the lowest y like the map."""
+    v = np.frombuffer(g.pixels, dtype=np.uint8).reshape(g.height, g.width)
+    out = np.zeros((g.height, g.width, 4), dtype=np.uint8)
+    if g.style == "occupancy":
+        out[..., :3] = (255 - v)[..., None]
+        out[..., 3] = np.where(np.abs(v.astype(np.int16) - 128) <= 2, 0, 255)
+    else:
+        out[..., 0], out[..., 1], out[..., 3] = 255, 60, v
+    return out
+
+
 class RerunViz:
     """The runner's :class:`agent.runtime.Visualizer` on a Rerun recording stream."""
 
@@ -112,6 +124,16 @@ class RerunViz:
                 rec.log(it.path, rr.TextLog(it.text, level=it.level))
             elif isinstance(it, VizScalar):
                 rec.log(it.path, rr.Scalars(it.value))
+            elif isinstance(it, VizGrid):
+                rec.log(
+                    it.path,
+                    rr.Transform3D(
+                        translation=[it.origin_x_m, it.origin_y_m, 0.0],
+                        scale=[it.resolution_m, it.resolution_m, 1.0],
+                    ),
+                )
+                order = -8.0 if it.style == "heat" else -9.0  # above the known map (-10)
+                rec.log(f"{it.path}/cells", rr.Image(grid_rgba(it), draw_order=order))
 
     def close(self) -> None:
         self.rec.flush(timeout_sec=2.0)
