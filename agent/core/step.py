@@ -5,8 +5,9 @@ Randomness (the random evader's destinations) comes from generators seeded by (s
 so the same inputs give the same outputs on a robot, in multi-process simulation and in
 lock-step.
 
-One step folds the inputs into the state (pose, peers, camera frames into the evader belief,
-game over), decides what to do (the pursuit policy of ``config.game.policy`` on the belief,
+One step folds the inputs into the state (pose: SLAM on odometry and laser by default, with
+the returns of known robots masked, else odometry or ground truth; peers and their shared SLAM
+maps; camera frames into the evader belief; game over), decides what to do (the pursuit policy of ``config.game.policy`` on the belief,
 the evasion policy of ``config.game.evader_policy``, or stop), drives there (Move To
 Destination on a path planned on the known map, with Collision Avoidance on limit cycles for
 the paper's policies and the evader, :func:`_navigate`; the baselines global-max and
