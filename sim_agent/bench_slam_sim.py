@@ -257,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--maps", nargs="+", default=list(DEFAULT_MAPS),
                    help=f"maps (default: {' '.join(DEFAULT_MAPS)})")
     p.add_argument("--duration", type=float, default=300.0, help="exploration time per run, s (default 300)")
-    p.add_argument("--seeds", type=int, default=3, help="exploration seeds per map (default 3)")
+    p.add_argument("--seeds", type=int, default=3,
+                   help="exploration seeds per map (default 3; 0 skips the explorations)")
     p.add_argument("--games", type=int, default=3,
                    help="game seeds per map and localization (default 3; 0 skips the games)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
@@ -279,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\r  runs {done}/{len(ex) + len(gm)}  {time.perf_counter() - t0:.0f} s", end="",
                   file=sys.stderr, flush=True)
     print(file=sys.stderr)
-    _print_explore([f.result() for f in ex], args.duration)
+    if ex:
+        _print_explore([f.result() for f in ex], args.duration)
     if gm:
         _print_games([f.result() for f in gm])
     return 0

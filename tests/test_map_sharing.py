@@ -109,9 +109,24 @@ def test_slam_game_captures_and_the_team_map_covers_both_pursuers() -> None:
         col = int((s.x_m - merged.origin_x_m) / merged.resolution_m)
         row = int((s.y_m - merged.origin_y_m) / merged.resolution_m)
         assert merged.logodds[row, col] < 0.0, (rid, t)
-    occupied = int((merged.logodds > 0.5).sum())
-    own = int((g.runners[P1].state.localizer.grid.logodds > 0.5).sum())  # type: ignore[union-attr]
-    assert occupied > own
+    # what pursuer 2 mapped and pursuer 1 never saw is known in pursuer 1's team map
+    own = g.runners[P1].state.localizer.grid  # type: ignore[union-attr]
+    theirs = map_merge.from_update(p1.peer_maps[P2])
+    rows, cols = np.nonzero(np.abs(theirs.logodds) > 0.3)
+    x = theirs.origin_x_m + (cols + 0.5) * theirs.resolution_m
+    y = theirs.origin_y_m + (rows + 0.5) * theirs.resolution_m
+
+    def at(gr: LogOddsGrid) -> np.ndarray:
+        c = np.floor((x - gr.origin_x_m) / gr.resolution_m).astype(int)
+        r = np.floor((y - gr.origin_y_m) / gr.resolution_m).astype(int)
+        inside = (r >= 0) & (c >= 0) & (r < gr.logodds.shape[0]) & (c < gr.logodds.shape[1])
+        out = np.zeros(len(x), dtype=np.float32)
+        out[inside] = gr.logodds[r[inside], c[inside]]
+        return out
+
+    only_theirs = at(own) == 0.0
+    assert only_theirs.sum() > 100
+    assert (at(merged)[only_theirs] != 0.0).mean() > 0.99
 
 
 @pytest.mark.timeout(60)

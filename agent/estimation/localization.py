@@ -56,7 +56,7 @@ def start_localizer(
     return SlamLocalizer(init_slam(config, start), empty_grid(gcfg, centre), gcfg, None, start)
 
 
-ROBOT_MASK_MARGIN_M = 0.2  # beyond the robot's radius: latency of the shared poses
+ROBOT_MASK_MARGIN_M = 0.5  # beyond the radius: both robots' pose errors, the shared poses' latency
 
 
 def mask_robots(
