@@ -294,7 +294,13 @@ def _fold_pose(
     if state.localizer is not None:
         seed = (ctx.seed, 1 if ctx.me.role is Role.PURSUER else 0, ctx.me.number)
         if scans and state.pose is not None:
-            others = [(p.pose.x_m, p.pose.y_m) for p in state.peers.values()]
+            # pursuers know their teammates and where they last saw the evader; the evader
+            # knows the pursuers (it plays against their shared poses)
+            others = [
+                (p.pose.x_m, p.pose.y_m)
+                for r, p in state.peers.items()
+                if r.role is Role.PURSUER
+            ]
             if state.sighting is not None:
                 others.append(state.sighting.position)
             scans = (mask_robots(scans[-1], state.pose, others, ctx.config.robot.radius_m),)
