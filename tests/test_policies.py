@@ -10,7 +10,7 @@ import pytest
 
 from agent.config import GameConfig, load_config
 from agent.coordination import belief as bel
-from agent.coordination import evasion, policies
+from agent.coordination import evasion, intercept, policies, search
 from agent.coordination.messages import RobotState
 from agent.coordination.navigation import build_planning_grid
 from agent.coordination.policies import CAPTURE_AIM
@@ -91,14 +91,19 @@ def test_improved_global_max_search_spreads_over_modes() -> None:
 
 
 def test_improved_global_max_tracking_targets_capture_points() -> None:
-    """Eq. (7), (10): each pursuer heads for the point of C around q* facing it."""
+    """Eq. (7), (10): pursuers that cannot get ahead of the evader head for the point of C
+    around q* facing them."""
     e = (6.0, 3.0)
     p = bel.observe_detection(CELLS, bel.uniform(CELLS).p, e, (0.0025, 0.0, 0.0, 0.0025))
-    team = {P1: (2.0, 3.0), P2: (6.0, 5.5)}
+    team = {P1: (2.0, 3.0), P2: (3.0, 6.0 - 3.0 * 0.5)}
     d = policies.decide(game("improved-global-max"), CELLS, p, team, P1, tracking=True)
     r = CAPTURE_AIM * R_S
     assert d.evader is not None and near(d.evader, e, 0.1)
-    assert near(d.targets[P1], (e[0] - r, e[1]), 0.12) and near(d.targets[P2], (e[0], e[1] + r), 0.12)
+    assert d.roles == {P1: "chaser", P2: "chaser"}
+    assert near(d.targets[P1], (e[0] - r, e[1]), 0.12)
+    ux, uy = team[P2][0] - e[0], team[P2][1] - e[1]
+    n = math.hypot(ux, uy)
+    assert near(d.targets[P2], (e[0] + r * ux / n, e[1] + r * uy / n), 0.12)
     assert r < R_S
 
 
@@ -159,6 +164,67 @@ def test_follow_moves_the_targets_with_the_evader() -> None:
     assert f.roles == d.roles and f.keys == d.keys
     assert f.evader is not None and near(f.evader, (7.0, 3.5), 0.15)
     assert all(math.dist(t, f.evader) == pytest.approx(CAPTURE_AIM * R_S) for t in f.targets.values())
+
+
+def test_follow_keeps_interceptors_waiting_and_moves_chasers() -> None:
+    """improved-global-max between decisions: the chaser's point of C follows the evader, an
+    interceptor keeps its interception cell."""
+    e = (5.0, 3.0)
+    p0 = bel.observe_detection(CELLS, bel.uniform(CELLS).p, e, (0.0025, 0.0, 0.0, 0.0025))
+    team = {P1: (1.5, 3.0), P2: (10.5, 3.0)}
+    g = game("improved-global-max")
+    d = policies.decide(g, CELLS, p0, team, P1, tracking=True)
+    assert d.roles == {P1: "chaser", P2: "interceptor"}
+    p1 = bel.observe_detection(CELLS, bel.uniform(CELLS).p, (6.0, 3.0), (0.0025, 0.0, 0.0, 0.0025))
+    f = policies.follow(d, CELLS, p1, team, g)
+    assert f.targets[P2] == d.targets[P2] and f.roles == d.roles
+    assert f.evader is not None and math.dist(f.targets[P1], f.evader) == pytest.approx(CAPTURE_AIM * R_S)
+
+
+def test_escape_route_and_interception() -> None:
+    """Running from a chaser, the evader's escape point is the far end of the room, which it
+    reaches first; the chaser has no interception point, a pursuer beyond the evader cuts
+    the route off between the two; an evader surrounded has no escape."""
+    e, behind, beyond = (5.0, 3.0), (1.5, 3.0), (10.5, 3.0)
+    ratio = GAME.evader_speed_mps / GAME.pursuer_speed_mps
+    lone = CELLS.distances_from([behind])
+    esc = intercept.escape(CELLS, e, lone, ratio)
+    assert esc is not None
+    ex, _ = CELLS.xy(esc.node)
+    assert ex > 10.0  # the far end of the room, away from the chaser
+    assert esc.d_evader[esc.node] / ratio + intercept.ESCAPE_MARGIN_M < lone[0, esc.node]
+    assert intercept.intercept(esc, lone[0], ratio) is None
+    other = CELLS.distances_from([beyond])[0]
+    cut = intercept.intercept(esc, other, ratio)
+    assert cut is not None and esc.route[cut]
+    x, _ = CELLS.xy(cut)
+    assert e[0] < x < beyond[0]
+    assert other[cut] * ratio + intercept.INTERCEPT_MARGIN_M < esc.d_evader[cut]
+    cornered = CELLS.distances_from([(4.0, 3.0), (6.0, 3.0), (5.0, 1.0), (5.0, 5.0)])
+    assert intercept.escape(CELLS, e, cornered, ratio) is None
+
+
+@pytest.mark.parametrize("policy", ["improved-global-max", "assigned-global-max"])
+def test_paper_policies_search_far_from_the_start_first(policy: str) -> None:
+    """Before the first detection the paper's policies weight the search by the hiding prior:
+    a small bump of belief next to the team's start loses to the far end of the room, which
+    global-max ignores; the reference stays at the start as the team moves; once the evader
+    has been detected the prior is gone and the bump gets a pursuer."""
+    flat = bel.uniform(CELLS).p
+    p = 0.95 * flat + 0.05 * bumps((2.5, 3.0, 1.0))
+    team = {P1: (1.5, 2.5), P2: (1.5, 3.5)}
+    d = policies.decide(game(policy), CELLS, p, team, P1, tracking=False)
+    assert d.origin == team and not d.hunted
+    assert all(t[0] > 10.0 for t in d.targets.values())
+    gm = policies.decide(game("global-max"), CELLS, p, team, P1, tracking=False)
+    assert near(gm.targets[P1], (2.5, 3.0))
+    assert search.score(CELLS, p)[CELLS.node_at(2.5, 3.0)] > search.score(CELLS, p)[CELLS.node_at(10.6, 1.4)]
+    moved = {P1: (3.0, 2.5), P2: (3.0, 3.5)}
+    again = policies.decide(game(policy), CELLS, p, moved, P1, tracking=False, previous=d)
+    assert again.origin == team
+    seen = policies.decide(game(policy), CELLS, p, moved, P1, tracking=True, previous=again)
+    after = policies.decide(game(policy), CELLS, p, team, P1, tracking=False, previous=seen)
+    assert after.hunted and any(near(t, (2.6, 3.0)) for t in after.targets.values())
 
 
 # ---------------------------------------------------------------- evasion

@@ -17,12 +17,14 @@ the arg-max refined to sub-cell precision (:func:`belief.most_likely`).
   ahead (ours).
   Both baselines use a point sensor model, as Vidal et al.'s definitions do.
 * ``improved-global-max`` (the paper, eq. 7-10): the predicted evader position
-  q*_{k+1} = arg-max of the predicted belief (eq. 7). While the evader is tracked, every pursuer
-  heads for its point of the circle C around q*_{k+1} (eq. 10), with theta* the bearing from
-  q* to that pursuer, so the straight segment to it is the shortest way into the safe region.
-  The prediction uses the evader's estimated velocity (the v^e of the paper's evader state,
-  eq. 3), over the pursuer's time to get there, at most :data:`LEAD_S` (ours: the paper does
-  not give the horizon), so pursuers intercept instead of trailing.
+  q*_{k+1} = arg-max of the predicted belief (eq. 7). While the evader is tracked, the pursuer
+  nearest q* (path length; the paper's i*) heads for its point of the circle C around q*_{k+1}
+  (eq. 10), with theta* the bearing from q* to that pursuer, so the straight segment to it is
+  the shortest way into the safe region. The prediction uses the evader's estimated velocity
+  (the v^e of the paper's evader state, eq. 3), over the pursuer's time to get there, at most
+  :data:`LEAD_S` (ours: the paper does not give the horizon). Ours, where the paper says
+  nothing of the other pursuers: each of them that can get ahead of the evader on its escape
+  route waits for it there (:mod:`intercept`), the rest head for their own points of C too.
   While searching, the pursuers' desired positions maximise the summed probability of eq. (8)
   under the paper's constraint that two vehicles cannot occupy the same cell: the n_p best
   modes of the score at least :data:`MODE_SEPARATION_M` apart, handed out greedily, best mode
@@ -34,15 +36,25 @@ the arg-max refined to sub-cell precision (:func:`belief.most_likely`).
   path length over the belief cells, with a bonus for keeping the previous assignment
   (hysteresis).
 
-C is drawn with radius ``aim * r_s`` (aim < 1, ours) so that arriving at the point means
-d <= r_s despite estimation noise: the paper asks for "a certain location that lies in the
-safe region".
+Both of the paper's policies (not the baselines, which keep Vidal et al.'s definitions) search
+with a hiding prior until the evader is first detected (ours): an evader that hides from the
+team hides far from where the team starts, so the search score is weighted by
+exp(d / HIDE_SCALE_M) of the path length d from the nearest start position
+(:func:`search.score`). Start positions are the team's positions at its first decision, kept
+in :attr:`Decision.origin`; a fixed reference, so the weight does not recede as the pursuers
+advance. After the first detection the belief alone drives the search.
+
+C is drawn with radius ``aim * r_s`` (aim = :data:`CAPTURE_AIM`, ours) so that arriving at the
+point means d <= r_s despite estimation noise: the paper asks for "a certain location that
+lies in the safe region". q* comes from 0.4 m cells whose centres keep off the walls, so by an
+evader in a corner it sits up to a few decimetres short of the evader, on the pursuer's side;
+with aim = 0.5 the point of C still lies within r_s of the evader.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,6 +63,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from agent.config import GameConfig
 from agent.coordination import belief as bel
+from agent.coordination import intercept
 from agent.coordination.belief import BeliefGrid
 from agent.coordination.pursuit import capture_point, circle_slots
 from agent.coordination.search import search_modes
@@ -59,7 +72,7 @@ from agent.core.types import RobotId
 Point = tuple[float, float]
 
 LOCAL_WINDOW_M = 2.0
-CAPTURE_AIM = 0.75
+CAPTURE_AIM = 0.5
 MASS_WEIGHT_M = 3.0
 KEEP_BONUS_M = 2.0
 SNAP_M = 1.5
@@ -74,7 +87,8 @@ class Decision:
     ``targets``/``roles`` hold every pursuer's destination and role (``searcher``, ``chaser``,
     ``interceptor``); ``evader`` is q*_{k+1} while tracking; ``slots`` the points of C in use;
     ``keys`` the assignment to remember (slot index, or the mode cell) for hysteresis;
-    ``phi_rad`` the angle of slot 0.
+    ``phi_rad`` the angle of slot 0; ``origin`` where each pursuer was at its first decision
+    (the team's start poses) and ``hunted`` whether the evader has been detected since.
     """
 
     policy: str
@@ -85,6 +99,8 @@ class Decision:
     slots: tuple[Point, ...] = ()
     keys: dict[RobotId, int] | None = None
     phi_rad: float = 0.0
+    origin: dict[RobotId, Point] = field(default_factory=dict)
+    hunted: bool = False
 
 
 def decide(
@@ -107,16 +123,24 @@ def decide(
     for local-max, every row for the others.
     """
     policy = game.policy
+    origin = dict(previous.origin) if previous is not None else {}
+    for rid in sorted(team):
+        origin.setdefault(rid, team[rid])
+    hunted = tracking or (previous is not None and previous.hunted)
+    hiding = None
+    if policy in ("improved-global-max", "assigned-global-max") and not hunted:
+        hiding = bg.distances_from([origin[rid] for rid in sorted(origin)])
     if policy == "global-max":
         d = _global_max(bg, predicted, team, tracking)
     elif policy == "local-max":
         d = _local_max(bg, predicted, team, tracking, me, heading_rad)
     elif policy == "improved-global-max":
-        d = _improved(bg, predicted, team, tracking, velocity, game)
+        d = _improved(bg, predicted, team, tracking, velocity, game, hiding)
     elif policy == "assigned-global-max":
-        d = _assigned(bg, predicted, team, tracking, velocity, game, previous)
+        d = _assigned(bg, predicted, team, tracking, velocity, game, previous, hiding)
     else:
         raise ValueError(f"unknown pursuit policy {policy!r}")
+    d = replace(d, origin=origin, hunted=hunted)
     if tracking or previous is None or previous.tracking:
         return d
     # search targets that moved less than SNAP_M stay put (ours: no dithering, fewer re-plans)
@@ -175,12 +199,13 @@ def _improved(
     tracking: bool,
     velocity: Point,
     game: GameConfig,
+    hiding: NDArray[np.float64] | None,
 ) -> Decision:
     ids = sorted(team)
-    if tracking:
-        return _improved_targets(bel.most_likely(bg, predicted), ids, team, velocity, game)
-    found, _ = search_modes(bg, predicted, len(ids))
     dist = bg.distances_from([team[rid] for rid in ids])
+    if tracking:
+        return _improved_tracking(bg, bel.most_likely(bg, predicted), ids, team, dist, velocity, game)
+    found, _ = search_modes(bg, predicted, len(ids), hiding)
     free = list(range(len(ids)))
     chosen: dict[RobotId, Point] = {}
     keys: dict[RobotId, int] = {}
@@ -194,16 +219,37 @@ def _improved(
     return Decision("improved-global-max", False, chosen, dict.fromkeys(ids, "searcher"), keys=keys)
 
 
-def _improved_targets(
-    q: Point, ids: list[RobotId], team: dict[RobotId, Point], velocity: Point, game: GameConfig
+def _improved_tracking(
+    bg: BeliefGrid,
+    q: Point,
+    ids: list[RobotId],
+    team: dict[RobotId, Point],
+    dist: NDArray[np.float64],
+    velocity: Point,
+    game: GameConfig,
 ) -> Decision:
-    """Eq. (10) for every pursuer, around its own prediction of q*_{k+1}."""
-    r = CAPTURE_AIM * game.capture_radius_m
-    targets = {
-        rid: capture_point(lead(q, velocity, team[rid], game.pursuer_speed_mps), team[rid], r) for rid in ids
-    }
-    roles = dict.fromkeys(ids, "chaser")
-    return Decision("improved-global-max", True, targets, roles, q, tuple(targets.values()))
+    """Eq. (10) for the pursuer nearest q* (path length) and for every pursuer that cannot get
+    ahead of the evader; the others cut it off (:mod:`intercept`, ours)."""
+    qn = bg.node_at(*q)
+    nearest = min(range(len(ids)), key=lambda i: (dist[i, qn], i))
+    ratio = game.evader_speed_mps / game.pursuer_speed_mps
+    esc = intercept.escape(bg, q, dist[[nearest]], ratio)
+    targets: dict[RobotId, Point] = {}
+    roles: dict[RobotId, str] = {}
+    for i, rid in enumerate(ids):
+        node = None if i == nearest or esc is None else intercept.intercept(esc, dist[i], ratio)
+        if node is None:
+            targets[rid], roles[rid] = _on_c(q, team[rid], velocity, game), "chaser"
+        else:
+            targets[rid], roles[rid] = bg.xy(node), "interceptor"
+    slots = tuple(targets[rid] for rid in ids if roles[rid] == "chaser")
+    return Decision("improved-global-max", True, targets, roles, q, slots)
+
+
+def _on_c(q: Point, pursuer: Point, velocity: Point, game: GameConfig) -> Point:
+    """Eq. (10): the pursuer's point of C around its prediction of q*_{k+1}."""
+    ahead = lead(q, velocity, pursuer, game.pursuer_speed_mps)
+    return capture_point(ahead, pursuer, CAPTURE_AIM * game.capture_radius_m)
 
 
 def _assigned(
@@ -214,6 +260,7 @@ def _assigned(
     velocity: Point,
     game: GameConfig,
     previous: Decision | None,
+    hiding: NDArray[np.float64] | None,
 ) -> Decision:
     ids = sorted(team)
     dist = bg.distances_from([team[rid] for rid in ids])
@@ -240,7 +287,7 @@ def _assigned(
         roles = {ids[i]: "chaser" if i == nearest else "interceptor" for i in rows}
         keys = {ids[i]: int(j) for i, j in zip(rows, assigned, strict=True)}
         return Decision("assigned-global-max", True, targets, roles, q, tuple(slots), keys, phi)
-    found, s = search_modes(bg, predicted, len(ids))
+    found, s = search_modes(bg, predicted, len(ids), hiding)
     if not found:
         found = [int(np.argmax(s))]
     while len(found) < len(ids):  # fewer modes than pursuers: the best one takes the rest
@@ -281,8 +328,13 @@ def follow(
     if previous.policy == "global-max":
         return replace(previous, targets=dict.fromkeys(previous.targets, q), evader=q)
     if previous.policy == "improved-global-max":
-        ids = [rid for rid in sorted(previous.targets) if rid in team]
-        return _improved_targets(q, ids, team, velocity, game)
+        targets = {
+            rid: _on_c(q, team[rid], velocity, game) if role == "chaser" else previous.targets[rid]
+            for rid, role in previous.roles.items()
+            if rid in team
+        }
+        on_c = tuple(t for rid, t in targets.items() if previous.roles[rid] == "chaser")
+        return replace(previous, targets=targets, evader=q, slots=on_c)
     if previous.policy == "assigned-global-max" and previous.keys is not None:
         chaser = next((rid for rid, role in previous.roles.items() if role == "chaser" and rid in team), None)
         c = lead(q, velocity, team[chaser], game.pursuer_speed_mps) if chaser is not None else q

@@ -7,6 +7,10 @@ that score, at least :data:`MODE_SEPARATION_M` apart: the maximisers of the pape
 under its constraint that two vehicles cannot occupy the same cell. When a region is seen
 empty its mass drops and the modes move on, so the team searches again from the belief
 whenever the evader is lost.
+
+With the path lengths from the team's start positions, the score is also weighted by the
+hiding prior exp(d / HIDE_SCALE_M) (ours, used by the paper's policies before the first
+detection; see :mod:`policies`): an evader hiding from the team is more likely far from it.
 """
 
 from __future__ import annotations
@@ -19,16 +23,26 @@ from agent.coordination.belief import BeliefGrid
 
 SCORE_RADIUS_M = 1.2
 MODE_SEPARATION_M = 4.0
+HIDE_SCALE_M = 6.0
 
 
-def score(bg: BeliefGrid, predicted: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Belief mass around each cell (see the module docstring)."""
-    return bel.smoothed(bg, predicted, SCORE_RADIUS_M)
+def score(
+    bg: BeliefGrid, predicted: NDArray[np.float64], d_start: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """Belief mass around each cell (see the module docstring); given the path lengths (m,
+    one row per start position) ``d_start``, times the hiding prior exp(d / HIDE_SCALE_M) of
+    the distance d to the nearest start, scaled to 1 at the farthest cell."""
+    s = bel.smoothed(bg, predicted, SCORE_RADIUS_M)
+    if d_start is None or not len(d_start):
+        return s
+    d = d_start.min(axis=0)
+    d = np.where(np.isfinite(d), d, 0.0)
+    return s * np.exp((d - d.max()) / HIDE_SCALE_M)
 
 
 def search_modes(
-    bg: BeliefGrid, predicted: NDArray[np.float64], k: int
+    bg: BeliefGrid, predicted: NDArray[np.float64], k: int, d_start: NDArray[np.float64] | None = None
 ) -> tuple[list[int], NDArray[np.float64]]:
     """The ``k`` best cells of the score, spread apart (best first), and the score itself."""
-    s = score(bg, predicted)
+    s = score(bg, predicted, d_start)
     return bel.modes(bg, s, k, MODE_SEPARATION_M), s
