@@ -75,6 +75,7 @@ def run_sim_agent(
     bus = ZenohBus(session, game, me)
     grid = load_map(config.game.map, config.sim.map_resolution_m)
     runner: AgentRunner | None = None
+    clock = SimClock(config.sim.speed)
     after = 0
     last_frame = time.monotonic()
     try:
@@ -88,10 +89,11 @@ def run_sim_agent(
                     return 1
                 continue
             last_frame = time.monotonic()
+            clock.frame(f.time_s)
             if runner is None:
                 ctx = build_context(me, config, grid, f.start, localization, config.sim.seed)
                 camera = SimCamera(io) if me.role is Role.PURSUER else None
-                base, laser = _drivers(config, f.ports, io, truth=localization == "truth")
+                base, laser = _drivers(config, f.ports, io, localization == "truth", clock)
                 runner = AgentRunner(initial_state(ctx), base, laser, camera, bus, viz)
                 log.info(
                     "%s: first frame at t=%.1f s, playing (%s, %s)",
@@ -122,8 +124,24 @@ def run_sim_agent(
         sub.undeclare()
 
 
+class SimClock:
+    """Simulated time now (s), from the last sensor frame's world time and the wall time
+    since, at the game's speed: the clock of drivers that stamp data themselves."""
+
+    def __init__(self, speed: float) -> None:
+        self.speed = speed
+        self._sim_s = 0.0
+        self._wall_s = time.monotonic()
+
+    def frame(self, sim_s: float) -> None:
+        self._sim_s, self._wall_s = sim_s, time.monotonic()
+
+    def __call__(self) -> float:
+        return self._sim_s + (time.monotonic() - self._wall_s) * self.speed
+
+
 def _drivers(
-    config: Config, ports: dict[str, str], io: RobotIO, truth: bool
+    config: Config, ports: dict[str, str], io: RobotIO, truth: bool, sim_clock: SimClock
 ) -> tuple[BaseDriver, LaserDriver]:
     """The simulated drivers, or the real P2OS / SICK drivers on the world's emulators."""
     base: BaseDriver = SimBase(io)
@@ -139,5 +157,8 @@ def _drivers(
         if ports.get("laser") == "mobilesim":
             laser = MobileSimLaser(p2os.connection)
     if ports.get("laser", "").startswith("socket://"):
-        laser = SickLmsDriver(SickLmsConfig(port=ports["laser"], resolution_deg=1.0))
+        # scans must be stamped on the base's clock: the world's time for the simulated base
+        # (SLAM looks up the odometry at each scan's stamp), the connection's for P2OS
+        clock = time.monotonic if "base" in ports else sim_clock
+        laser = SickLmsDriver(SickLmsConfig(port=ports["laser"], resolution_deg=1.0), clock=clock)
     return base, laser
