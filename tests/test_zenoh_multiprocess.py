@@ -110,7 +110,7 @@ def test_killing_a_pursuer_mid_game(tmp_path: Path) -> None:
         "--seed",
         "2",
         "--speed",
-        "4",
+        "2",
         "--max-time",
         "150",
         "--no-multicast-scouting",
