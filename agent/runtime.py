@@ -20,6 +20,8 @@ from agent.coordination.messages import Message
 from agent.core.step import AgentState, Inputs, Outputs, step, team_map
 from agent.core.types import RobotId
 from agent.drivers.base import BaseDriver, CameraDriver, LaserDriver
+from agent.estimation.occupancy import to_occupancy_grid
+from agent.maps.ros import save_ros_map
 from agent.viz.events import VizItem
 
 log = logging.getLogger(__name__)
@@ -28,9 +30,6 @@ log = logging.getLogger(__name__)
 def save_team_map(state: AgentState, yaml_path: Path) -> Path | None:
     """Write the agent's SLAM team map (its own merged with its teammates') as a ROS map
     (``.yaml`` + ``.pgm``); None when the agent ran without SLAM."""
-    from agent.estimation.occupancy import to_occupancy_grid
-    from agent.maps.ros import save_ros_map
-
     merged = team_map(state)
     if merged is None:
         return None

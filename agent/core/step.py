@@ -7,12 +7,13 @@ lock-step.
 
 One step folds the inputs into the state (pose: SLAM on odometry and laser by default, with
 the returns of known robots masked, else odometry or ground truth; peers and their shared SLAM
-maps; camera frames into the evader belief; game over), decides what to do (the pursuit policy of ``config.game.policy`` on the belief,
-the evasion policy of ``config.game.evader_policy``, or stop), drives there (Move To
-Destination on a path planned on the known map, with Collision Avoidance on limit cycles for
-the paper's policies and the evader, :func:`_navigate`; the baselines global-max and
-local-max keep the platform's re-planning round obstructing robots, :func:`_obstacles`),
-gates the command through the safety rules and emits the messages for the team.
+maps; camera frames into the evader belief; game over), decides what to do (the pursuit
+policy of ``config.game.policy`` on the belief, the evasion policy of
+``config.game.evader_policy``, or stop), drives there (Move To Destination on a path planned
+on the known map, with Collision Avoidance on limit cycles for the paper's policies and the
+evader, :func:`_navigate`; the baselines global-max and local-max keep the platform's
+re-planning round obstructing robots, :func:`_obstacles`), gates the command through the
+safety rules and emits the messages for the team.
 
 Decentralised: every pursuer folds the same camera frames (its own one tick late, with its
 teammates' that arrive then, so in lock-step all beliefs are identical) and decides the team's
@@ -53,7 +54,7 @@ from agent.core.types import (
     wrap_angle,
 )
 from agent.estimation.localization import SlamLocalizer, localize, mask_robots, start_localizer
-from agent.estimation.occupancy import LogOddsGrid
+from agent.estimation.occupancy import LogOddsGrid, occupied_255
 from agent.maps.grid import OccupancyGrid
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
 
@@ -942,8 +943,7 @@ def _viz(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
 
 def _map_image(grid: LogOddsGrid, path: str) -> VizGrid:
     """Occupancy probability (0 free .. 255 occupied, unknown mid-grey)."""
-    p = 1.0 / (1.0 + np.exp(-grid.logodds.astype(np.float64)))
-    q = np.round(p * 255.0).astype(np.uint8)
+    q = occupied_255(grid)
     h, w = q.shape
     return VizGrid(path, q.tobytes(), w, h, grid.resolution_m, grid.origin_x_m, grid.origin_y_m, 1.0,
                    "occupancy")

@@ -80,9 +80,10 @@ def mask_robots(
     d2 = (x[:, None] - r[None, :, 0]) ** 2 + (y[:, None] - r[None, :, 1]) ** 2
     near = (d2 < (radius_m + ROBOT_MASK_MARGIN_M) ** 2).any(axis=1)
     flags = np.zeros(len(scan.ranges_m), np.uint8) if scan.flags is None else np.array(scan.flags)
-    if not (near & (flags == BeamFlag.OK)).any():
+    robot = near & (flags == BeamFlag.OK)
+    if not robot.any():
         return scan
-    flags[near & (flags == BeamFlag.OK)] = BeamFlag.ROBOT
+    flags[robot] = BeamFlag.ROBOT
     flags.flags.writeable = False
     return replace(scan, flags=flags)
 

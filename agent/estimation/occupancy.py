@@ -146,8 +146,20 @@ def to_occupancy_grid(grid: LogOddsGrid, config: GridConfig | None = None,
     return OccupancyGrid(data, grid.resolution_m, grid.origin_x_m, grid.origin_y_m, name=name)
 
 
+_LUT_STEPS = 16  # log-odds quantised to 1/16 for the image: at most 2 grey levels off
+
+
+def occupied_255(grid: LogOddsGrid) -> NDArray[np.uint8]:
+    """Occupancy probability of every cell scaled to 0..255 (unknown 128), rows as stored.
+    Through a lookup table on quantised log-odds: an exp per cell cost ~10 ms on a
+    700 x 400 map, and the agent draws its map every 2 s."""
+    top = int(np.ceil(float(np.abs(grid.logodds).max(initial=0.0)) * _LUT_STEPS))
+    levels = np.arange(-top, top + 1) / _LUT_STEPS
+    lut = np.round(255.0 / (1.0 + np.exp(-levels))).astype(np.uint8)
+    return lut[np.rint(grid.logodds * _LUT_STEPS).astype(np.int32) + top]
+
+
 def grid_image(grid: LogOddsGrid) -> NDArray[np.uint8]:
     """Grey image (row 0 at the top, so +y points up): black occupied, white free, grey
     unknown, shaded by occupancy probability."""
-    p = 1.0 / (1.0 + np.exp(grid.logodds.astype(np.float64)))  # probability of free
-    return np.ascontiguousarray((p * 255.0).round().astype(np.uint8)[::-1])
+    return np.ascontiguousarray((255 - occupied_255(grid))[::-1])

@@ -21,7 +21,7 @@ import zenoh
 
 from agent.coordination import keys
 from agent.coordination import messages as wire
-from agent.coordination.messages import EvaderReport, GameOver, Message, RobotState
+from agent.coordination.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
 from agent.core.types import RobotId
 from agent.runtime import Inbox
 
@@ -137,7 +137,7 @@ class ZenohBus:
             self._pubs["state"].put(payload)
         elif isinstance(msg, EvaderReport):
             self._pubs["evader"].put(payload)
-        elif isinstance(msg, wire.MapUpdate):
+        elif isinstance(msg, MapUpdate):
             self._pubs["map"].put(payload)
         elif isinstance(msg, GameOver):
             self._events.put(payload)
