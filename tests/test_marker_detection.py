@@ -1,14 +1,18 @@
-"""Marker detection on rendered images: bearing, range, occlusion, distractors, timing."""
+"""Marker detection on rendered images: bearing, range, occlusion, distractors, timing; camera
+detection in a whole lock-step game; the camera benchmark's scoring and game mode."""
 
 from __future__ import annotations
 
+import argparse
 import math
 import time
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 
-from agent.core.types import BeamFlag, DetectionSet, LaserScan, Pose2
+from agent.config import load_config
+from agent.core.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, RobotId, Role
 from agent.drivers.base import CameraDriver
 from agent.estimation.marker_detection import (
     CameraModel,
@@ -19,6 +23,7 @@ from agent.estimation.marker_detection import (
 )
 from agent.maps.grid import OCCUPIED, OccupancyGrid
 from agent.maps.loader import load_map
+from sim_agent import bench_camera
 from sim_agent.camera_render import (
     Distractor,
     MarkerPanel,
@@ -26,6 +31,8 @@ from sim_agent.camera_render import (
     render_frame,
     simulate_scan,
 )
+from sim_agent.camera_sensor import RenderedCameras
+from sim_agent.lockstep import LockstepGame
 from sim_agent.sim_camera import SimCamera, SimCameraConfig, WorldView
 
 CAM = CameraModel()
@@ -157,6 +164,40 @@ def test_evader_wins_over_distractors() -> None:
     assert abs(best.bearing_rad - bearing) <= math.radians(1.0)
     others = dset.detections[1:]
     assert all(d.confidence < best.confidence - 0.3 for d in others)
+
+
+MARKER_YELLOW = MarkerPanel().color_bgr
+DULL_YELLOW = (30, 175, 205)
+
+
+@pytest.mark.parametrize(
+    "colour", [MARKER_YELLOW, YELLOWISH, DULL_YELLOW], ids=["marker-yellow", "yellowish", "dull-yellow"]
+)
+@pytest.mark.parametrize(
+    "shape",
+    [
+        (6.0, 5.3, 0.25, 0.2, 1.0),  # marker-sized poster 0.6 m above the marker's height
+        (4.0, 6.2, 0.7, 0.5, 0.0),  # a big box on the floor
+        (13.9, 5.5, 0.6, 0.9, 0.2),  # a big poster on the far wall
+        (4.0, 5.6, 0.25, 0.2, 0.0),  # marker-sized tile on the floor
+    ],
+    ids=["high-poster", "floor-box", "far-poster", "floor-tile"],
+)
+def test_marker_coloured_distractor_with_the_wrong_geometry_loses(
+    colour: tuple[int, int, int], shape: tuple[float, float, float, float, float]
+) -> None:
+    """Colour alone makes no detection: in the marker's own yellow too, a distractor of the wrong
+    size or height is rejected or scored far below the evader, alone or beside it."""
+    grid, robot = room(), Pose2(1.5, 5.0, 0.0)
+    distractor = Distractor(*shape, colour)
+    alone = detect_scene(grid, robot, [], (distractor,))
+    assert all(d.confidence < 0.3 for d in alone.detections), alone.detections
+    target = Pose2(6.0, 4.6, 0.0)
+    both = detect_scene(grid, robot, [evader_at(target.x_m, target.y_m)], (distractor,))
+    bearing, _ = truth_polar(robot, target)
+    best = both.detections[0]
+    assert abs(best.bearing_rad - bearing) <= math.radians(1.0) and best.confidence > 0.5
+    assert all(d.confidence < best.confidence - 0.3 for d in both.detections[1:])
 
 
 def test_without_laser_the_range_is_none() -> None:
@@ -338,3 +379,79 @@ def test_sim_camera_with_zoom_and_tilt(tilt: float, zoom: float) -> None:
     best = dset.detections[0]
     assert abs(best.bearing_rad - bearing) <= math.radians(0.5)
     assert best.range_m == pytest.approx(rng_m, abs=0.15) and best.confidence > 0.5
+
+
+# --- camera detection in whole lock-step games and the benchmark's scoring ------------------------
+
+
+def test_lockstep_game_with_camera_detection_ends_in_capture(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--detector camera``: every detection set the pursuers get comes from a rendered frame
+    through the marker detector (the camera's 48.8 deg view, not the oracle's 60 deg), the
+    sightings point at the true evader, and the game ends in capture without collisions."""
+    cfg = load_config(None, sim={"seed": 3, "detector": "camera"}, game={"max_time_s": 300.0})
+    game = LockstepGame(cfg)
+    world = game.world
+    assert isinstance(world.cameras, RenderedCameras)
+    delivered: list[DetectionSet] = []
+    on_target: list[float] = []
+    detections = world.detections
+
+    def recording(rid: RobotId) -> DetectionSet | None:
+        ds = detections(rid)
+        if ds is not None:
+            delivered.append(ds)
+            evader = next(r.pose for r in world.robots.values() if r.rid.role is Role.EVADER)
+            bearing, _ = truth_polar(world.robots[rid].pose, evader)
+            on_target.extend(
+                abs(math.remainder(d.bearing_rad - bearing, math.tau))
+                for d in ds.detections
+                if d.confidence >= cfg.game.min_detection_confidence
+            )
+        return ds
+
+    monkeypatch.setattr(world, "detections", recording)
+    r = game.run()
+    assert r.captured and r.reason == "capture", r
+    assert r.robot_robot_collisions == 0 and r.robot_wall_collisions == 0
+    assert len(delivered) >= 2 * 0.9 * r.sim_time_s / cfg.sim.camera_period_s  # both pursuers
+    assert all(ds.fov_rad == pytest.approx(CAM.hfov_rad(0.0)) for ds in delivered)
+    hits = [e for e in on_target if e <= math.radians(1.0)]
+    assert len(hits) >= 20 and len(hits) >= 0.5 * len(on_target)
+
+
+def test_bench_scores_true_and_false_positives() -> None:
+    """The benchmark's per-frame scoring: a visible evader matched, a hidden one not a positive,
+    a detection elsewhere a false positive (and one on a distractor counted as such)."""
+    robot = Pose2(1.0, 1.0, 0.0)
+    evader = evader_at(5.0, 1.0)
+    scoring = bench_camera.Scoring(0.5, math.radians(3.0), 8.0)
+    f = CAM.focal_px(0.0)
+    full = int((f * 0.25 / 4.0) * (f * 0.2 / 4.0))
+    hit = Detection(math.radians(0.5), 3.78, 0.9)  # 0.5 deg off, 0.22 m short
+    off = Detection(math.radians(20.0), 3.0, 0.8)
+    poster = Distractor(1.0 + 3.0 * math.cos(math.radians(20.0)), 1.0 + 3.0 * math.sin(math.radians(20.0)),
+                        0.3, 0.2)
+    ds = DetectionSet(0.0, (hit, off, Detection(0.0, 4.0, 0.2)))
+    o = bench_camera.score(CAM, robot, evader, full, ds, scoring, (poster,))
+    assert o.visible and o.true_positive and o.false_positives == 1 and o.false_on_distractors == 1
+    assert o.bearing_error_rad == pytest.approx(math.radians(0.5))
+    assert o.position_error_m == pytest.approx(math.hypot(4.0 - 3.78 * math.cos(math.radians(0.5)),
+                                                          3.78 * math.sin(math.radians(0.5))))
+    hidden = bench_camera.score(CAM, robot, evader, 0, DetectionSet(0.0, (hit,)), scoring)
+    assert not hidden.visible and not hidden.true_positive and hidden.false_positives == 1
+    half = bench_camera.score(CAM, robot, evader, full // 4, DetectionSet(0.0, (hit,)), scoring)
+    assert (half.visible, half.true_positive, half.false_positives) == (False, False, 0)
+
+
+def test_bench_game_mode_scores_every_frame_and_leaves_the_game_unchanged() -> None:
+    """``bench_camera --games``: the timed, scoring detector does not change the game; every
+    frame of both pursuers is scored, and the evader is seen in some of them."""
+    args = argparse.Namespace(pursuers=2, distractors=None, map="corridor", max_time=20.0,
+                              localization="truth")
+    run = bench_camera.play_game(3, args, bench_camera.Scoring(0.5, math.radians(3.0), 8.0))
+    cfg = load_config(None, sim={"seed": 3, "detector": "camera"}, game={"max_time_s": 20.0})
+    plain = asdict(LockstepGame(cfg).run())
+    assert run.sim_time_s == plain["sim_time_s"] and run.capture_time_s == plain["capture_time_s"]
+    assert len(run.outcomes) >= 2 * 0.9 * run.sim_time_s / cfg.sim.camera_period_s
+    assert any(o.true_positive for o in run.outcomes)
+    assert all(o.detect_s > 0.0 and o.render_s > 0.0 for o in run.outcomes)
