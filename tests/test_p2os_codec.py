@@ -551,3 +551,45 @@ def test_reader_recovers_after_garbage_truncation_and_bad_checksum(
     assert out[-1] == payload
     assert out.count(payload) >= copies - 1  # a rejected frame consumes nothing
     assert reader.bad_checksum + reader.bad_length >= 1  # at least the corrupt packet
+
+
+_junk_parts = st.one_of(
+    st.binary(max_size=16),
+    st.just(b"\xfa\xfb"),
+    st.integers(0, 255).map(lambda n: b"\xfa\xfb" + bytes((n,))),  # any byte count, in or out of range
+    payloads.map(build_packet),
+    st.tuples(payloads, st.integers(0, MAX_PAYLOAD + 4)).map(lambda t: build_packet(t[0])[: t[1]]),
+)
+
+
+def _frames_by_the_rules(stream: bytes) -> list[bytes]:
+    """The receiver rules of p2os.md, byte by byte: hunt FA FB, reject a byte count outside
+    3..200 or a bad checksum and resume one byte further; an accepted packet is skipped whole."""
+    out: list[bytes] = []
+    i = 0
+    while i + 3 <= len(stream):
+        count, end = stream[i + 2], i + 3 + stream[i + 2]
+        if stream[i : i + 2] == b"\xfa\xfb" and 3 <= count <= 200 and end <= len(stream):
+            payload = stream[i + 3 : end - 2]
+            if checksum(payload) == int.from_bytes(stream[end - 2 : end], "big"):
+                out.append(payload)
+                i = end
+                continue
+        i += 1
+    return out
+
+
+@given(st.lists(_junk_parts, max_size=30), st.integers(1, 64), payloads)
+def test_reader_survives_header_dense_junk(parts: list[bytes], chunk: int, last: bytes) -> None:
+    """Random bytes rarely contain FA FB; this stream is made of headers, byte counts, whole and
+    truncated packets, read in arbitrary chunks. The reader must emit exactly what the receiver
+    rules give, keep at most one packet buffered, and find the packet after the junk (the zero
+    padding is longer than any frame started inside the junk)."""
+    stream = b"".join(parts) + bytes(MAX_PAYLOAD + 5) + build_packet(last)
+    reader = PacketReader()
+    out: list[bytes] = []
+    for i in range(0, len(stream), chunk):
+        out += reader.feed(stream[i : i + chunk])
+        assert reader.buffered <= MAX_PAYLOAD + 5
+    assert out == _frames_by_the_rules(stream)
+    assert out[-1] == last and reader.buffered == 0

@@ -7,10 +7,14 @@ config (SIPs every 50 ms, keep-alive 0.1 s) to keep the suite fast.
 from __future__ import annotations
 
 import errno
+import itertools
 import math
 import os
+import select
 import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -21,7 +25,7 @@ import numpy as np
 import pytest
 import serial
 
-from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2
+from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2, wrap_angle
 from agent.drivers.base import (
     BaseDriver,
     DeviceNotFound,
@@ -103,6 +107,41 @@ class KinematicPort:
         with self._lock:
             self._advance()
             return self.truth_offset.compose(self._pose)
+
+
+class FastForwardPort(KinematicPort):
+    """A KinematicPort on a simulated clock: each SIP cycle (one ``latest_odometry`` call by
+    the emulator) advances the robot by ``step_s`` of robot time, the truth query does not.
+
+    Long drives (tens of metres, several 15-bit wraps) then take seconds, and every SIP-to-SIP
+    step is exactly ``v * step_s`` whatever the machine's scheduling jitter.
+    """
+
+    def __init__(self, step_s: float) -> None:
+        super().__init__()
+        self.step_s = step_s
+        self.heading_travelled_rad = 0.0
+        self.path_m = 0.0
+
+    def _advance(self) -> None:
+        pass  # time only moves with the SIP cycle
+
+    @property
+    def pose(self) -> Pose2:
+        with self._lock:
+            return self._pose
+
+    def latest_odometry(self) -> Odometry:
+        with self._lock:
+            p, dt = self._pose, self.step_s
+            self._pose = Pose2(
+                p.x_m + self._v * dt * math.cos(p.theta_rad),
+                p.y_m + self._v * dt * math.sin(p.theta_rad),
+                p.theta_rad + self._w * dt,
+            )
+            self.heading_travelled_rad += self._w * dt
+            self.path_m += abs(self._v) * dt
+            return Odometry(self._t, self._pose, self._v, self._w, battery_v=12.7)
 
 
 def wait_until(predicate: Callable[[], object], timeout_s: float = 5.0) -> bool:
@@ -212,6 +251,100 @@ def test_odometry_comes_back_in_si_units(base: P2osBase, robot: KinematicPort) -
     assert last.pose.x_m == pytest.approx(true_pose.x_m, abs=0.03)
     assert last.pose.x_m == pytest.approx(0.5, abs=0.08)
     assert last.battery_v == pytest.approx(12.7) and not last.stalled and last.truth is None
+
+
+def _assert_odometry_matches_truth(readings: list[Odometry], truth_offset: Pose2) -> int:
+    """Each reading's odometry, mapped into the truth frame, equals its cycle's SIMSTAT pose.
+
+    SIMSTAT carries whole mm and whole degrees; the SIP 0.84 mm and 360/4096 deg units.
+    Returns how many readings carried a true pose.
+    """
+    checked = 0
+    for r in readings:
+        if r.truth is None:
+            continue
+        expected = truth_offset.compose(r.pose)
+        assert (r.truth.x_m, r.truth.y_m) == pytest.approx((expected.x_m, expected.y_m), abs=0.002)
+        assert abs(wrap_angle(r.truth.theta_rad - expected.theta_rad)) <= math.radians(0.6)
+        checked += 1
+    return checked
+
+
+def test_0_3_mps_for_2_s_reads_0_6_m_matching_the_true_pose(
+    emulator: P2osEmulator, robot: KinematicPort
+) -> None:
+    """Issue 4's acceptance drive: VEL 300 for 2 s, then odometry against SIMSTAT ground truth."""
+    with P2osBase.open(fast_config(emulator.url, sim_truth=True)) as b:
+        before: list[Odometry] = []
+        assert wait_until(lambda: gather(lambda: [r for r in b.poll() if r.truth], before))
+        start = before[-1]
+        t0 = time.monotonic()
+        while (left := t0 + 2.0 - time.monotonic()) > 0.0:
+            b.command_velocity(0.3, 0.0)
+            time.sleep(min(0.02, left))
+        b.stop()
+        driven_s = time.monotonic() - t0
+        assert wait_until(lambda: robot.last_command == (0.0, 0.0))
+        time.sleep(0.25)  # stationary SIPs (every 50 ms), each with its SIMSTAT
+        drive = b.poll()
+    end = drive[-1]
+    assert end.truth is not None and start.truth is not None and end.v_mps == 0.0
+    moving = [r for r in drive if r.v_mps > 0.0]
+    assert len(moving) >= 30  # 40 SIPs in 2 s at 50 ms
+    assert all(r.v_mps == pytest.approx(0.3, abs=0.001) for r in moving)
+    odo_m = start.pose.distance_to(end.pose)
+    assert odo_m == pytest.approx(0.6, abs=0.03)
+    assert odo_m == pytest.approx(0.3 * driven_s, abs=0.015)
+    assert end.pose.y_m == pytest.approx(start.pose.y_m, abs=0.002)
+    assert end.pose.theta_rad == pytest.approx(start.pose.theta_rad, abs=1e-3)
+    assert start.truth.distance_to(end.truth) == pytest.approx(odo_m, abs=0.003)
+    assert _assert_odometry_matches_truth([start, *drive], robot.truth_offset) >= len(drive) - 1
+
+
+@pytest.mark.timeout(60)
+def test_long_drive_wraps_counters_and_heading_through_the_driver() -> None:
+    """Tens of metres through driver and emulator: X and Y pass 27.5 m (15-bit counters wrap
+    32767 -> 0) and come back below 0 (0 -> 32767, twice), heading crosses +-180 deg both
+    ways. Every reading must still agree with the emulator's true pose, and the last one
+    with the simulated robot's pose."""
+    robot = FastForwardPort(step_s=1.0)  # per 30 ms SIP: 0.75 m at most (glitch limit 1 m)
+    wrap_m = 32768 * 0.84 / 1000.0
+    readings: list[Odometry] = []
+    with (
+        P2osEmulator(robot, sip_period_s=0.03) as emu,
+        P2osBase.open(fast_config(emu.url, sim_truth=True)) as b,
+    ):
+
+        def drive(v: float, w_deg: float, until: Callable[[], bool]) -> None:
+            deadline = time.monotonic() + 15.0
+            while not until():
+                assert time.monotonic() < deadline, f"leg ({v} m/s, {w_deg} deg/s) unfinished"
+                b.command_velocity(v, math.radians(w_deg))
+                readings.extend(b.poll())
+                time.sleep(0.01)
+            b.stop()
+            assert wait_until(lambda: robot.last_command == (0.0, 0.0))
+
+        # CCW through +180 deg to about 45-65 deg (10 deg per SIP).
+        drive(0.0, 10.0, lambda: robot.heading_travelled_rad >= math.radians(405.0))
+        drive(0.75, 0.0, lambda: min(robot.pose.x_m, robot.pose.y_m) > wrap_m + 0.5)
+        drive(-0.75, 0.0, lambda: max(robot.pose.x_m, robot.pose.y_m) < -0.5)
+        # CW through -180 deg.
+        drive(0.0, -10.0, lambda: robot.heading_travelled_rad <= math.radians(-200.0))
+        time.sleep(0.2)
+        readings.extend(b.poll())
+        assert b.connection.reconnects == 0
+    assert robot.path_m > 2 * (wrap_m + 0.5)
+    xs = [r.pose.x_m for r in readings]
+    ys = [r.pose.y_m for r in readings]
+    assert min(max(xs), max(ys)) > wrap_m and max(min(xs), min(ys)) < -0.5
+    steps = [(p.pose.theta_rad, q.pose.theta_rad) for p, q in itertools.pairwise(readings)]
+    assert any(q - p < -math.pi and wrap_angle(q - p) > 0 for p, q in steps)  # CCW past 180
+    assert any(q - p > math.pi and wrap_angle(q - p) < 0 for p, q in steps)  # CW past -180
+    assert _assert_odometry_matches_truth(readings, robot.truth_offset) >= len(readings) - 1
+    last, final = readings[-1].pose, robot.pose
+    assert (last.x_m, last.y_m) == pytest.approx((final.x_m, final.y_m), abs=0.001)
+    assert abs(wrap_angle(last.theta_rad - final.theta_rad)) <= math.radians(0.1)
 
 
 def test_stall_reaches_odometry(base: P2osBase, robot: KinematicPort) -> None:
@@ -330,6 +463,32 @@ def test_reconnects_after_an_abrupt_drop(base: P2osBase, emulator: P2osEmulator)
     assert wait_until(lambda: emulator.stats().motors_enabled)
 
 
+def test_after_a_drop_the_robot_stays_stopped_until_commanded_again(
+    emulator: P2osEmulator, robot: KinematicPort
+) -> None:
+    """The link drops while the robot drives: it stops with the link, the driver reconnects
+    and does not replay the old target (the deadman is set long so it cannot be what stops
+    the robot); the caller's next command drives it again."""
+    with P2osBase.open(fast_config(emulator.url, command_timeout_s=10.0)) as b:
+        b.command_velocity(0.3, 0.0)
+        assert wait_until(lambda: robot.last_command == pytest.approx((0.3, 0.0)))
+        emulator.drop_client()
+        assert wait_until(lambda: b.fault is not None)
+        assert robot.last_command == (0.0, 0.0)
+        assert wait_until(lambda: b.fault is None)
+        back_at = time.monotonic()
+        assert wait_until(lambda: emulator.stats().motors_enabled)
+        x = robot.latest_odometry().pose.x_m
+        time.sleep(0.5)  # five keep-alive periods: a replayed target would have gone out
+        assert robot.last_command == (0.0, 0.0)
+        assert robot.latest_odometry().pose.x_m == x
+        recent = emulator.stats().recent
+        assert [c.value for t, c in recent if t > back_at and c.number == Cmd.VEL] in ([], [0])
+        assert b.connection.reconnects == 1
+        b.command_velocity(0.2, 0.0)
+        assert wait_until(lambda: robot.last_command == pytest.approx((0.2, 0.0)))
+
+
 def test_laser_view_assembles_scans(emulator: P2osEmulator, robot: KinematicPort) -> None:
     ranges = np.linspace(0.5, 4.0, 361)
     ranges[10] = 8.0  # no return (at the port's max range)
@@ -432,6 +591,60 @@ def test_close_on_signals_stops_the_robot(base: P2osBase, robot: KinematicPort) 
         restore()
     finally:
         signal.signal(signal.SIGUSR1, previous)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+_DRIVE_UNTIL_SIGNALLED = """
+import sys, time
+from agent.drivers.p2os import P2osBase, P2osConfig, close_on_signals
+
+with P2osBase.open(P2osConfig(sys.argv[1], keepalive_s=0.1)) as base:
+    close_on_signals(base)  # SIGTERM, SIGHUP; SIGINT unwinds the with block
+    said = False
+    while True:
+        base.command_velocity(0.3, 0.0)
+        sip = base.last_sip
+        if not said and sip is not None and sip.left_raw == sip.right_raw == 300:
+            print("driving", flush=True)
+            said = True
+        time.sleep(0.02)
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signalled_driver_process_stops_the_robot(
+    signum: int, emulator: P2osEmulator, robot: KinematicPort
+) -> None:
+    """A process driving the robot gets SIGINT or SIGTERM: before its link closes the robot
+    must receive VEL 0, ENABLE 0 and CLOSE from it (a link that merely drops would not send
+    them), and the process must still end by that signal."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _DRIVE_UNTIL_SIGNALLED, emulator.url],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        ready, _, _ = select.select([proc.stdout], [], [], 20.0)
+        line = proc.stdout.readline() if ready else ""
+        assert line == "driving\n", proc.stderr.read() if proc.poll() is not None else "no output"
+        assert robot.last_command == pytest.approx((0.3, 0.0))
+        signalled_at = time.monotonic()
+        proc.send_signal(signum)
+        code = proc.wait(timeout=10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == -signum
+    after = [c for t, c in emulator.stats().recent if t >= signalled_at]
+    assert [c.value for c in after if c.number == Cmd.VEL][-1:] == [0], after
+    assert any(c.number == Cmd.ENABLE and c.value == 0 for c in after), after
+    assert after[-1].number == Cmd.CLOSE, after
+    assert robot.last_command == (0.0, 0.0)
 
 
 # --------------------------------------------------------------------------------------------
