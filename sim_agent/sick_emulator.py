@@ -78,6 +78,8 @@ log = logging.getLogger(__name__)
 
 LMS_TYPE = b"LMS200;30106"
 """Answer to the type request 0x3A."""
+CATCH_UP_S = 0.1
+"""Longest stall (wall seconds) of the emulator thread after which the stream catches up."""
 
 
 def scan_period_s(variant: Variant, baud: int, telegram_bytes: int | None = None) -> float:
@@ -546,32 +548,44 @@ class SickLmsEmulator:
     def _reply(self, line: _Line, code: int, data: bytes = b"") -> None:
         self._send(line, encode_reply(code, data, STATUS_OK, self._address))
 
-    def _occupy_line(self, n_bytes: int) -> None:
-        """Account for ``n_bytes`` of transmit time at the sensor's rate."""
+    def _occupy_line(self, n_bytes: int, start: float | None = None) -> None:
+        """Account for ``n_bytes`` of transmit time at the sensor's rate, starting at
+        ``start`` (default: now) or when the line is free, whichever is later."""
         busy = wire_time_s(n_bytes, self._baud) / self._speedup
-        self._line_free = max(time.monotonic(), self._line_free) + busy
+        begin = time.monotonic() if start is None else start
+        self._line_free = max(begin, self._line_free) + busy
 
-    def _send(self, line: _Line, data: bytes) -> bool:
+    def _send(self, line: _Line, data: bytes, start: float | None = None) -> bool:
         """Write to the host (which heard the request, so listens at our rate)."""
-        self._occupy_line(len(data))
+        self._occupy_line(len(data), start)
         if line.write(data):
             return True
         log.debug("LMS emulator: host connection broke while sending")
         return False
 
-    def _emit(self, line: _Line | None, data: bytes) -> bool:
+    def _emit(self, line: _Line | None, data: bytes, start: float | None = None) -> bool:
         """Unprompted output: sent only if the host listens at the sensor's rate."""
         if line is not None and self._can_talk(line):
-            return self._send(line, data)
-        self._occupy_line(len(data))
+            return self._send(line, data, start)
+        self._occupy_line(len(data), start)
         return False
 
     def _stream_scan(self, line: _Line | None, now: float) -> None:
+        """Send the scan due at ``_next_scan``.
+
+        A real LMS streams on its own clock, so the schedule runs from when the scan was
+        due, not from when this thread woke up (that would add the wake-up and encoding
+        time to every period and stream slower than the line allows). A late thread catches
+        up; after a stall longer than :data:`CATCH_UP_S` and a scan period the schedule
+        restarts from now instead of sending a long burst.
+        """
         telegram = self._scan_telegram()
-        sent = self._emit(line, telegram)
+        period = scan_period_s(self._variant, self._baud, len(telegram)) / self._speedup
+        due = self._next_scan if now - self._next_scan < max(period, CATCH_UP_S) else now
+        sent = self._emit(line, telegram, start=due)
         t_sent = time.monotonic()
         mirror = self._variant.revolutions / MIRROR_HZ / self._speedup
-        self._next_scan = max(now + mirror, self._line_free)
+        self._next_scan = max(due + mirror, self._line_free)
         if sent:
             self.scans_sent += 1
             if self._on_scan_sent is not None:

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from agent.drivers.base import ProtocolError
@@ -163,22 +163,149 @@ def test_reader_never_raises_and_only_emits_what_was_sent(data: bytes, cuts: lis
         assert u.encode() in data
 
 
-@given(st.binary(max_size=300), telegrams, st.binary(max_size=30), st.lists(st.integers()))
-def test_reader_recovers_after_garbage(garbage: bytes, telegram: bytes, tail: bytes, cuts: list[int]) -> None:
+scans = st.builds(
+    lambda n, seed: encode_measurements(
+        np.random.default_rng(seed).integers(0, 1 << 16, n, dtype=np.uint16), Units.MM
+    ),
+    st.sampled_from([5, 181, 361]),
+    st.integers(0, 2**32 - 1),
+)
+"""0xB0 telegrams with random words: long, and full of false STX bytes like real scans."""
+
+any_telegram = st.one_of(telegrams, scans)
+
+
+def feed_all(reader: TelegramReader, data: bytes, cuts: list[int], bytewise: bool) -> list[Telegram]:
+    """Feed ``data`` one byte per read (a serial port at 38400 baud) or in random pieces."""
+    pieces = [data[i : i + 1] for i in range(len(data))] if bytewise else chunked(data, cuts)
+    return [u for piece in pieces for u in reader.feed(piece)]
+
+
+def spans_boundary(stream: bytes, boundary: int) -> bool:
+    """Whether a CRC-valid candidate starts before ``boundary`` and ends after it.
+
+    Line noise that happens to frame a valid telegram over the start of the next real one
+    (odds about 2^-16 per false STX) hides it; no parser can tell, so properties exclude it.
+    """
+    for k in range(boundary):
+        if stream[k] != 0x02 or k + 4 > len(stream):
+            continue
+        end = k + (stream[k + 2] | stream[k + 3] << 8) + 6
+        if boundary < end <= len(stream) and crc16(stream[k : end - 2]) == int.from_bytes(
+            stream[end - 2 : end], "little"
+        ):
+            return True
+    return False
+
+
+@given(
+    st.binary(max_size=300),
+    any_telegram,
+    st.binary(max_size=30),
+    st.lists(st.integers()),
+    st.booleans(),
+)
+def test_reader_recovers_the_next_telegram_after_garbage(
+    garbage: bytes, telegram: bytes, tail: bytes, cuts: list[int], bytewise: bool
+) -> None:
+    stream = garbage + telegram + tail
+    assume(not spans_boundary(stream, len(garbage)))
     reader = TelegramReader()
-    stream = garbage + telegram + telegram + tail
-    units = [u for chunk in chunked(stream, cuts) for u in reader.feed(chunk)]
-    framed = [u.encode() for u in units if u.address is not None]
-    assert framed.count(telegram) >= 1
+    framed = [u.encode() for u in feed_all(reader, stream, cuts, bytewise) if u.address is not None]
+    assert telegram in framed
+    assert reader.buffered <= MAX_LEN + 6
 
 
-@given(telegrams, telegrams, st.integers(1, 255), st.lists(st.integers()))
-def test_reader_recovers_after_bad_crc(bad: bytes, good: bytes, flip: int, cuts: list[int]) -> None:
+@given(
+    st.binary(max_size=20).map(lambda b: b.replace(b"\x02", b"")),
+    st.sampled_from([b"\x02\x80\x2c\x03", b"\x02\x80\x05", b"\x02", b"\x02\x00\x01\x00\x31"]),
+    any_telegram,
+    st.lists(st.integers()),
+    st.booleans(),
+)
+def test_reader_recovers_after_a_false_header(
+    noise: bytes, header: bytes, telegram: bytes, cuts: list[int], bytewise: bool
+) -> None:
+    """A false STX whose LEN (up to 812) runs past the real telegram does not hide it."""
+    stream = noise + header + telegram
+    assume(not spans_boundary(stream, len(noise + header)))
+    reader = TelegramReader()
+    framed = [u.encode() for u in feed_all(reader, stream, cuts, bytewise) if u.address is not None]
+    assert framed == [telegram]
+    assert reader.framing_errors + reader.crc_errors >= 1
+
+
+@given(any_telegram, st.data(), any_telegram, st.lists(st.integers()), st.booleans())
+def test_reader_recovers_after_a_cut_telegram(
+    cut: bytes, data: st.DataObject, good: bytes, cuts: list[int], bytewise: bool
+) -> None:
+    """A telegram cut short (the sensor power-cycled mid-scan) is dropped, the next one kept."""
+    keep = data.draw(st.integers(1, len(cut) - 1))
+    stream = cut[:keep] + good
+    assume(not spans_boundary(stream, keep))
+    reader = TelegramReader()
+    framed = [u.encode() for u in feed_all(reader, stream, cuts, bytewise) if u.address is not None]
+    assert framed == [good]
+    assert reader.framing_errors + reader.crc_errors >= 1
+
+
+@given(any_telegram, any_telegram, st.integers(1, 255), st.lists(st.integers()), st.booleans())
+def test_reader_recovers_after_bad_crc(
+    bad: bytes, good: bytes, flip: int, cuts: list[int], bytewise: bool
+) -> None:
     corrupted = bad[:-1] + bytes((bad[-1] ^ flip,))
     reader = TelegramReader()
-    units = [u for chunk in chunked(corrupted + good, cuts) for u in reader.feed(chunk)]
+    units = feed_all(reader, corrupted + good, cuts, bytewise)
     assert reader.crc_errors >= 1
     assert good in [u.encode() for u in units if u.address is not None]
+    assert corrupted not in [u.encode() for u in units]
+
+
+@given(
+    st.lists(
+        st.tuples(st.binary(max_size=12).map(lambda b: b.replace(b"\x02", b"")), any_telegram),
+        max_size=6,
+    ),
+    st.lists(st.integers()),
+    st.booleans(),
+)
+def test_reader_recovers_every_telegram_between_noise_bursts(
+    parts: list[tuple[bytes, bytes]], cuts: list[int], bytewise: bool
+) -> None:
+    """Noise without STX between telegrams costs none of them, whatever the read sizes."""
+    stream = b"".join(noise + telegram for noise, telegram in parts)
+    reader = TelegramReader()
+    units = feed_all(reader, stream, cuts, bytewise)
+    assert [u.encode() for u in units if u.address is not None] == [t for _, t in parts]
+    assert reader.buffered == 0
+
+
+@given(
+    st.lists(
+        st.one_of(
+            st.binary(max_size=40),
+            any_telegram,
+            any_telegram.flatmap(lambda t: st.integers(1, len(t)).map(lambda k: t[:k])),
+            st.sampled_from([b"\x02\x80\xff\xff", b"\x02\x80\x2c\x03", b"\x06", b"\x15"]),
+        ),
+        max_size=12,
+    ),
+    st.sampled_from([None, {0x80}, {0x00}]),
+    st.lists(st.integers()),
+    st.booleans(),
+)
+def test_reader_never_raises_on_mixed_noise(
+    parts: list[bytes], addresses: set[int] | None, cuts: list[int], bytewise: bool
+) -> None:
+    """Fragments, cut and foreign telegrams and false headers: no exception, only bytes
+    that were sent, and the buffer stays within one telegram."""
+    data = b"".join(parts)
+    reader = TelegramReader(addresses)
+    units = feed_all(reader, data, cuts, bytewise)
+    for u in units:
+        assert u.encode() in data
+        assert addresses is None or u.address is None or u.address in addresses
+    assert reader.buffered <= MAX_LEN + 6
 
 
 @given(st.lists(telegrams, max_size=8), st.lists(st.integers()))

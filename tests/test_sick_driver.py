@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import errno
+import json
 import math
 import socket
+import statistics
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,13 +26,21 @@ from agent.drivers.base import (
     ProtocolError,
 )
 from agent.drivers.sick_lms import (
+    ACK,
+    NAK,
     Command,
     Mode,
+    Reply,
     SickLmsConfig,
     SickLmsDriver,
+    TelegramReader,
     Units,
     Variant,
+    decode_measurements,
+    decode_status,
+    encode_reply,
     open_port,
+    wire_time_s,
 )
 from sim_agent.sick_emulator import SickLmsEmulator, scan_period_s
 
@@ -95,11 +106,11 @@ def make_emulator() -> Iterator[Callable[..., SickLmsEmulator]]:
 
 
 @pytest.fixture
-def make_driver() -> Iterator[Callable[[SickLmsConfig], SickLmsDriver]]:
+def make_driver() -> Iterator[Callable[..., SickLmsDriver]]:
     made: list[SickLmsDriver] = []
 
-    def make(cfg: SickLmsConfig) -> SickLmsDriver:
-        d = SickLmsDriver(cfg)
+    def make(cfg: SickLmsConfig, **kw: Callable[[], float]) -> SickLmsDriver:
+        d = SickLmsDriver(cfg, **kw)
         made.append(d)
         return d
 
@@ -158,13 +169,101 @@ FULL_SEQUENCE = [
 ]
 
 
+# ---- the emulator on the wire --------------------------------------------------------------
+
+
+def public_vectors(shared_dir: Path) -> dict[str, bytes]:
+    doc = json.loads((shared_dir / "protocols" / "vectors_public.json").read_text())
+    return {v["name"]: bytes.fromhex(v["hex"]) for v in doc["vectors"] if v["protocol"] == "sick_lms2xx"}
+
+
+class RawHost:
+    """A host that writes telegrams by hand and reads the emulator's raw answer bytes."""
+
+    def __init__(self, address: tuple[str, int]) -> None:
+        self.sock = socket.create_connection(address, timeout=2.0)
+        self.rx = bytearray()
+
+    def ask(self, raw: bytes, n_units: int = 2, timeout_s: float = 2.0) -> bytes:
+        """Send ``raw``; return the bytes received until ``n_units`` units (ACK/NAK or
+        telegram) have arrived, framed by a fresh TelegramReader."""
+        self.rx.clear()
+        self.sock.sendall(raw)
+        reader = TelegramReader({0x80})
+        units = 0
+        deadline = time.monotonic() + timeout_s
+        while units < n_units:
+            assert time.monotonic() < deadline, f"only {bytes(self.rx).hex()} in answer to {raw.hex()}"
+            self.sock.settimeout(max(deadline - time.monotonic(), 0.01))
+            try:
+                chunk = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            assert chunk, "emulator closed the connection"
+            self.rx += chunk
+            units += len(reader.feed(chunk))
+        return bytes(self.rx)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_emulator_answers_the_public_telegrams_byte_for_byte(
+    shared_dir: Path, make_emulator: Callable[..., SickLmsEmulator]
+) -> None:
+    """The public host telegrams, written by hand: ACK, then the exact reply telegram; a
+    corrupted telegram gets a NAK and nothing else."""
+    vec = public_vectors(shared_dir)
+    emu = make_emulator(baud=9600)
+    host = RawHost(emu.start_tcp())
+    try:
+        accepted = bytes((ACK,)) + vec["reply_A0_ok_synthetic"]  # 06 02 80 03 00 A0 00 10 16 0A
+        assert host.ask(vec["baud_9600"]) == accepted  # names the current rate: a no-op
+        status = host.ask(vec["status_request_0x31"])
+        assert status[0] == ACK
+        st = decode_status(TelegramReader().feed(status[1:])[0])
+        assert (st.operating_mode, st.fov_deg, st.resolution_cdeg, st.units) == (Mode.REQUEST, 180, 50, 0)
+        assert host.ask(vec["type_req"]) == bytes((ACK,)) + encode_reply(Reply.TYPE, b"LMS200;30106")
+        for name, values in [
+            ("variant_180_100", 181),
+            ("variant_100_050", 201),
+            ("variant_180deg_0p5deg", 361),
+        ]:
+            data = vec[name][5:9]  # angle and resolution words
+            assert host.ask(vec[name]) == bytes((ACK,)) + encode_reply(Reply.VARIANT, b"\x01" + data), name
+            scan = host.ask(vec["single_scan_req"])
+            assert scan[0] == ACK
+            tel = TelegramReader().feed(scan[1:])[0]
+            assert len(decode_measurements(tel).values) == values, name
+        config = host.ask(vec["config_req"])
+        assert config[0] == ACK and config[1:5] == bytes.fromhex("02802400") and config[5] == Reply.CONFIG
+        assert host.ask(vec["install_mode_SICK_LMS"]) == accepted
+        assert emu.operating_mode == Mode.INSTALLATION
+        corrupted = bytearray(vec["status_request_0x31"])
+        corrupted[-1] ^= 0x01
+        assert host.ask(bytes(corrupted), n_units=1) == bytes((NAK,))
+        host.sock.settimeout(0.1)
+        with pytest.raises(TimeoutError):  # and no reply telegram after the NAK
+            host.sock.recv(4096)
+        # start continuous output: the accepted reply, then 0xB0 telegrams, 361 values in cm
+        answer = host.ask(vec["start_continuous_0x24"], n_units=4)
+        assert answer.startswith(accepted)
+        streamed = TelegramReader().feed(answer[len(accepted) :])
+        assert len(streamed) >= 2 and {t.command for t in streamed} == {Reply.VALUES}
+        scan0 = decode_measurements(streamed[0])
+        assert len(scan0.values) == 361 and scan0.units is Units.CM and scan0.status == 0x10
+        assert emu.streaming
+    finally:
+        host.close()
+
+
 # ---- initialisation ------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("start_baud", [9600, 19200, 38400, 500000])
 def test_initialises_from_each_baud_rate_on_a_pty(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
     start_baud: int,
 ) -> None:
     emu = make_emulator(baud=start_baud)
@@ -184,7 +283,7 @@ def test_initialises_from_each_baud_rate_on_a_pty(
 
 def test_initialises_over_tcp_and_to_500k_in_cm(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     emu = make_emulator(baud=19200)
     emu.start_tcp()
@@ -199,7 +298,7 @@ def test_initialises_over_tcp_and_to_500k_in_cm(
 
 def test_finds_a_sensor_left_streaming(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     emu = make_emulator(baud=9600, streaming=True)
     emu.start_tcp()
@@ -210,7 +309,7 @@ def test_finds_a_sensor_left_streaming(
 
 def test_wrong_password_is_a_protocol_error(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     emu = make_emulator(baud=38400)
     emu.start_tcp()
@@ -222,7 +321,7 @@ def test_wrong_password_is_a_protocol_error(
 
 
 def test_silent_port_reports_no_answer(
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     with socket.socket() as server:
         server.bind(("127.0.0.1", 0))
@@ -237,26 +336,62 @@ def test_silent_port_reports_no_answer(
 # ---- streaming -----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("resolution_deg", [1.0, 0.5])
+@pytest.mark.parametrize(
+    ("resolution_deg", "speedup", "n_scans"), [(1.0, 1.0, 9), (0.5, 1.0, 9), (0.5, 10.0, 60)]
+)
 def test_scans_arrive_at_the_rate_the_line_allows(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
     resolution_deg: float,
+    speedup: float,
+    n_scans: int,
 ) -> None:
-    emu = make_emulator(baud=38400, speedup=1.0)
+    """38400 baud: 10.3 scans/s at 1°, 5.2 at 0.5°, in real time and (emulator time, as
+    the sim's clock counts it) when the emulator runs ten times faster."""
+    emu = make_emulator(baud=38400, speedup=speedup)
     emu.start_tcp()
-    cfg = fast_config(emu.url, resolution_deg=resolution_deg, units=Units.CM)
-    driver = make_driver(cfg)
+    cfg = fast_config(emu.url, resolution_deg=resolution_deg, units=Units.CM, queue_size=100)
+
+    def clock() -> float:
+        return time.monotonic() * speedup
+
+    driver = make_driver(cfg, clock=clock)
     driver.wait_ready(5.0)
-    variant = cfg.variant
-    expected_hz = 1.0 / scan_period_s(variant, 38400)  # 10.3 Hz at 1°, 5.2 Hz at 0.5°
-    scans = collect(driver, 9, timeout_s=4.0)
+    # the protocol notes' figures: 372 / 732 bytes per scan, 3840 bytes/s at 38400 baud
+    telegram_bytes = {1.0: 372, 0.5: 732}[resolution_deg]
+    expected_hz = 3840 / telegram_bytes
+    assert 1.0 / scan_period_s(cfg.variant, 38400) == pytest.approx(expected_hz)
+    scans = collect(driver, n_scans, timeout_s=4.0)
     stamps = np.array([s.stamp_s for s in scans])
     assert (np.diff(stamps) > 0).all()
     rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-    assert rate == pytest.approx(expected_hz, rel=0.08)
-    assert stamps[-1] <= time.monotonic()
+    assert rate == pytest.approx(expected_hz, rel=0.05), f"{rate:.2f} scans/s, {emu.scans_sent} sent"
+    assert stamps[-1] <= clock()
     assert driver.stats().dropped_scans == 0
+
+
+def test_scans_read_together_keep_their_own_stamps(
+    make_emulator: Callable[..., SickLmsEmulator],
+    make_driver: Callable[..., SickLmsDriver],
+) -> None:
+    """A late reader thread gets several telegrams in one read: each scan is still stamped
+    one telegram's line time after the previous one, not all with the read's time."""
+    speedup = 50.0
+    emu = make_emulator(baud=38400, speedup=speedup)
+    emu.start_tcp()
+
+    def late_clock() -> float:
+        time.sleep(0.01)  # the reader thread is slow: ~5 telegrams pile up per read
+        return time.monotonic() * speedup  # the emulator's time, as the sim's clock is
+
+    cfg = fast_config(emu.url, resolution_deg=1.0, queue_size=1000, reply_timeout_s=0.5)
+    driver = make_driver(cfg, clock=late_clock)
+    driver.wait_ready(10.0)
+    scans = collect(driver, 60, timeout_s=10.0)
+    gaps = np.diff([s.stamp_s for s in scans])
+    line_s = wire_time_s(372, 38400)  # 181 values: the line, not the mirror, sets the pace
+    assert (gaps > 0).all()
+    assert statistics.median(gaps) == pytest.approx(line_s, rel=0.1)
 
 
 # ---- recovery ------------------------------------------------------------------------------
@@ -264,15 +399,19 @@ def test_scans_arrive_at_the_rate_the_line_allows(
 
 def test_recovers_from_power_cycle_mid_scan_via_power_up_telegram(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     emu = make_emulator(baud=38400)  # powers up at the operating rate: its 0x90 is heard
     emu.start_tcp()
     driver = make_driver(fast_config(emu.url, queue_size=1000))
     driver.wait_ready(5.0)
     polled = len(collect(driver, 3))
+    before = driver.stats()
     emu.restart(mid_scan=True)
     wait_for(lambda: driver.stats().initialisations >= 2)
+    # the half telegram reached the driver and was dropped, not decoded
+    after = driver.stats()
+    assert after.framing_errors + after.crc_errors > before.framing_errors + before.crc_errors
     driver.wait_ready(5.0)
     ready_at = driver.stats().scans
     wait_for(lambda: driver.stats().scans >= ready_at + 3)
@@ -287,18 +426,21 @@ def test_recovers_from_power_cycle_mid_scan_via_power_up_telegram(
 
 def test_recovers_from_power_cycle_back_to_9600(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     emu = make_emulator(baud=9600)
     emu.start_tcp()
     driver = make_driver(fast_config(emu.url))
     driver.wait_ready(5.0)
-    collect(driver, 2)
+    polled = len(collect(driver, 2))
+    wait_for(lambda: driver.stats().scans >= polled + 2)  # not polled yet
     emu.restart(mid_scan=True)
     assert emu.baud == 9600
     wait_for(lambda: driver.fault is not None)
     assert "no scan" in (driver.fault or "")
     # scans received before the fault stay queued for the agent
+    waiting = driver.poll()
+    assert len(waiting) >= 2 and polled + len(waiting) == driver.stats().scans
     driver.wait_ready(5.0)
     assert emu.baud == 38400 and emu.streaming
     collect(driver, 2)
@@ -306,7 +448,7 @@ def test_recovers_from_power_cycle_back_to_9600(
 
 def test_recovers_from_a_lost_link(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     emu = make_emulator(baud=38400)
     _, port = emu.start_tcp()
@@ -329,15 +471,23 @@ def test_recovers_from_a_lost_link(
 
 def test_recovers_when_the_sensor_stops_answering(
     make_emulator: Callable[..., SickLmsEmulator],
-    make_driver: Callable[[SickLmsConfig], SickLmsDriver],
+    make_driver: Callable[..., SickLmsDriver],
 ) -> None:
     emu = make_emulator(baud=38400)
     emu.start_tcp()
     driver = make_driver(fast_config(emu.url))
     driver.wait_ready(5.0)
+    wait_for(lambda: driver.stats().scans >= 2)  # not polled yet
     emu.set_silent(True)
+    wait_for(lambda: "no scan from the LMS" in (driver.fault or ""), timeout_s=5.0)
     wait_for(lambda: "no answer from the LMS" in (driver.fault or ""), timeout_s=5.0)
-    assert not driver.streaming and driver.poll() is not None
+    assert not driver.streaming and driver.baud == 38400
+    with pytest.raises(DriverError, match="check power, cable"):
+        driver.wait_ready(0.05)
+    # what arrived before the sensor went quiet is still delivered
+    waiting = driver.poll()
+    assert len(waiting) >= 2 and len(waiting) == driver.stats().scans
+    check_scan(waiting[-1], Variant(180, 50), 0.001)
     emu.set_silent(False)
     driver.wait_ready(5.0)
     collect(driver, 2)

@@ -301,11 +301,19 @@ class TelegramReader:
     ``addresses`` restricts accepted address bytes (the driver accepts only replies from its
     LMS, the emulator only telegrams to it); None accepts any. Valid telegrams to other
     addresses are skipped whole and counted in ``foreign_telegrams``.
+
+    Bytes can arrive one at a time (a serial port at 38400 baud): each STX inside a pending
+    candidate is classified once, and an incomplete one is looked at again only when enough
+    bytes for it have arrived, so a telegram fed byte by byte costs no more than linear work.
     """
 
     def __init__(self, addresses: Collection[int] | None = None) -> None:
         self._addresses = None if addresses is None else frozenset(addresses)
         self._buf = bytearray()
+        self._base = 0  # stream offset of _buf[0]
+        self._seen = 0  # stream offset up to which STX bytes inside candidates were classified
+        self._waiting: dict[int, int] = {}  # incomplete inner candidate -> stream length it needs
+        self._wake: float = 0  # while a candidate is pending: stream length worth looking at
         self.telegrams = 0
         self.foreign_telegrams = 0
         self.crc_errors = 0
@@ -314,12 +322,30 @@ class TelegramReader:
 
     def reset(self) -> None:
         """Drop buffered bytes (after a baud change or reconnect); counters are kept."""
+        self._base += len(self._buf)
+        self._seen = self._base
         self._buf.clear()
+        self._waiting.clear()
+        self._wake = 0
+
+    @property
+    def buffered(self) -> int:
+        """Bytes held back after the last :meth:`feed`: the start of an incomplete telegram.
+
+        They all arrived after the last unit that feed returned ended.
+        """
+        return len(self._buf)
 
     def feed(self, data: bytes) -> list[Telegram]:
         """Add received bytes; return the units completed by them, oldest first."""
         buf = self._buf
         buf += data
+        if self._wake > self._base + len(buf) and STX not in data:
+            # a candidate is pending and these bytes neither complete it, nor any candidate
+            # inside it, nor start a new one: nothing can change
+            self._seen = self._base + len(buf)
+            return []
+        self._wake = 0
         out: list[Telegram] = []
         pos = 0
         while pos < len(buf):
@@ -339,7 +365,9 @@ class TelegramReader:
                 self.foreign_telegrams += 1
                 pos = end
             elif status == "short" and not self._valid_inside(buf, start):
-                break  # wait for more bytes
+                # wait for more bytes: nothing changes before this many have arrived
+                self._wake = min(self._needs(buf, start), *self._waiting.values(), math.inf)
+                break
             else:
                 if status == "crc":
                     self.crc_errors += 1
@@ -348,6 +376,10 @@ class TelegramReader:
                 self.discarded_bytes += 1
                 pos = start + 1
         del buf[:pos]
+        self._base += pos
+        self._seen = max(self._seen, self._base)
+        if self._waiting:
+            self._waiting = {k: n for k, n in self._waiting.items() if k >= self._base}
         return out
 
     def _skip(self, buf: bytearray, pos: int, stop: int, out: list[Telegram]) -> None:
@@ -380,13 +412,40 @@ class TelegramReader:
         return ("foreign" if foreign else "ok"), end
 
     def _valid_inside(self, buf: bytearray, start: int) -> bool:
-        """Whether a complete valid telegram starts after ``start`` (the candidate is false)."""
-        k = buf.find(STX, start + 1)
-        while k >= 0:
-            if self._check(buf, k)[0] == "ok":
+        """Whether a complete valid telegram starts after ``start`` (the candidate is false).
+
+        Bytes never change once received, so a verdict on an inner candidate is final
+        except "short", which is kept in ``_waiting`` with the stream length it needs.
+        """
+        base, have = self._base, self._base + len(buf)
+        for key, need in list(self._waiting.items()):
+            k = key - base
+            if k <= start or need > have:
+                continue
+            status = self._check(buf, k)[0]
+            if status == "ok":
                 return True
+            if status == "short":
+                self._waiting[key] = self._needs(buf, k)
+            else:
+                del self._waiting[key]
+        k = buf.find(STX, max(start + 1, self._seen - base))
+        while k >= 0:
+            status = self._check(buf, k)[0]
+            if status in ("ok", "short"):
+                self._waiting[base + k] = self._needs(buf, k)
+                if status == "ok":
+                    self._seen = base + k + 1
+                    return True
             k = buf.find(STX, k + 1)
+        self._seen = have
         return False
+
+    def _needs(self, buf: bytearray, k: int) -> int:
+        """Stream length at which the candidate at ``k`` can be complete (the header first)."""
+        if len(buf) - k < 4:
+            return self._base + k + 4
+        return self._base + k + (buf[k + 2] | (buf[k + 3] << 8)) + 6
 
     @staticmethod
     def _unit(buf: bytearray, start: int, end: int) -> Telegram:
@@ -809,7 +868,8 @@ class SickLmsDriver:
     DriverError at once) and starts the thread, which finds the sensor's baud rate, sets
     variant, units and operating baud rate and starts continuous output. While that runs, or
     while recovering, :attr:`fault` says why there are no scans. Scans are stamped with
-    ``clock()`` at reception minus the telegram's time on the wire (≈ the end of the scan).
+    ``clock()`` at the arrival of the telegram's last byte minus the telegram's time on the
+    wire (≈ the end of the scan).
     """
 
     def __init__(self, config: SickLmsConfig, *, clock: Callable[[], float] = time.monotonic) -> None:
@@ -826,6 +886,7 @@ class SickLmsDriver:
         self._baud: int | None = None  # rate the sensor was last heard at
         self._link_baud = POWER_ON_BAUD
         self._counts = {"scans": 0, "dropped": 0, "decode": 0, "init": 0}
+        self._last_stamp = -math.inf
         self._link: _Link | None = _Link(open_port(config.port))
         self._thread = threading.Thread(target=self._run, name=f"sick-lms {config.port}", daemon=True)
         self._thread.start()
@@ -974,7 +1035,13 @@ class SickLmsDriver:
     # ---- telegram exchange -----------------------------------------------------------------
 
     def _next(self, deadline: float) -> tuple[float, int, Telegram] | None:
-        """The next received unit with its reception time and size, or None at ``deadline``."""
+        """The next received unit with the time its last byte arrived and its size on the
+        wire, or None at ``deadline``.
+
+        One read can hold several telegrams (the reader thread was late): the last byte read
+        arrived at about the read's time, and each unit ended the line time of the bytes
+        after it earlier, so telegrams batched in one read keep distinct, increasing times.
+        """
         assert self._link is not None
         while not self._pending:
             if self._stop.is_set():
@@ -985,7 +1052,14 @@ class SickLmsDriver:
             data = self._link.read(min(remaining, 0.05))
             if data:
                 t = self._clock()
-                self._pending.extend((t, _wire_size(tel), tel) for tel in self._reader.feed(data))
+                units = self._reader.feed(data)
+                after = self._reader.buffered
+                stamped: list[tuple[float, int, Telegram]] = []
+                for tel in reversed(units):
+                    size = _wire_size(tel)
+                    stamped.append((t - wire_time_s(after, self._link_baud), size, tel))
+                    after += size
+                self._pending.extend(reversed(stamped))
         return self._pending.popleft()
 
     def _transact(
@@ -1137,7 +1211,11 @@ class SickLmsDriver:
                     self._counts["decode"] += 1
                     log.warning("dropping bad scan: %s", e)
                     continue
-                self._push(self._laser_scan(scan, t_rx - wire_time_s(size, self._link_baud)))
+                # each scan ends after the previous one: keep stamps strictly increasing even
+                # when an emulator's burst beats the line-rate estimate of _next
+                stamp = max(t_rx - wire_time_s(size, self._link_baud), self._last_stamp + 1e-6)
+                self._last_stamp = stamp
+                self._push(self._laser_scan(scan, stamp))
                 deadline = time.monotonic() + cfg.scan_timeout_s
             elif tel.command == Reply.POWER_UP and tel.address is not None:
                 self._baud = self._link_baud
