@@ -234,16 +234,29 @@ SPLIT_PLANNER = build_planning_grid(SPLIT, 0.26, 0.12, 0.2, seeds=[(3.0, 3.0)])
 SPLIT_CELLS = bel.build_belief_grid(SPLIT, SPLIT_PLANNER, 0.4)
 
 
-def test_flee_and_hide_targets_run_away_from_the_pursuers() -> None:
-    """Flee: a cell the evader reaches first, far from the pursuer; hide: the farthest cell."""
+def test_flee_target_runs_away_from_the_pursuers() -> None:
+    """A cell the evader reaches first, beyond it as seen from the pursuer: the far room's far
+    side."""
     me, hunter = (4.0, 3.0), (1.0, 3.0)
     flee = evasion.flee_target(SPLIT_CELLS, me, [hunter], 0.8)
-    hide = evasion.hide_target(SPLIT_CELLS, me, [hunter])
     d = SPLIT_CELLS.distances_from([me, hunter])
-    for t in (flee, hide):
-        n = SPLIT_CELLS.node_at(*t)
-        assert d[1, n] > d[0, n] + 3.0  # beyond the evader, seen from the pursuer
-    assert hide[0] > 9.0  # the far room's far side
+    n = SPLIT_CELLS.node_at(*flee)
+    assert d[1, n] > d[0, n] + 3.0
+    assert flee[0] > 9.0
+
+
+def test_flee_target_never_lies_beyond_the_pursuers() -> None:
+    """The hiding evader's target is in its own Voronoi region: with the pursuer between it and
+    the far room, it stays on its side of the pursuer instead of walking past it to the cell
+    farthest from it."""
+    me, hunter = (1.0, 3.0), (4.0, 3.0)
+    t = evasion.flee_target(SPLIT_CELLS, me, [hunter], 0.8)
+    d = SPLIT_CELLS.distances_from([me, hunter])
+    farthest = SPLIT_CELLS.xy(int(np.argmax(np.where(np.isfinite(d[1]), d[1], -1.0))))
+    assert farthest[0] > 9.0  # the farthest cell overall is past the pursuer ...
+    assert t[0] < 4.0  # ... the target is not
+    n = SPLIT_CELLS.node_at(*t)
+    assert d[0, n] / 0.8 < d[1, n]
 
 
 def test_smart_target_is_out_of_every_pursuers_sight() -> None:

@@ -4,9 +4,12 @@ cells (0.4 m, linked like the planning graph), path lengths by Dijkstra over the
 * ``limit-cycle`` (the paper, section III.C and IV): once the nearest pursuer is within the
   danger distance the evader flees, going round the pursuers on limit cycles of radius
   r > r_s (the navigation layer, :mod:`agent.coordination.limit_cycle`), toward
-  :func:`flee_target`; otherwise it heads for :func:`hide_target`, the free space farthest
-  from the pursuers. Ours: the flee target is the cell farthest from the pursuers among those
-  the evader reaches first (path length scaled by the speed ratio, with a margin).
+  :func:`flee_target`; otherwise it walks (at 0.6 of its speed, re-planning every 3 s) to the
+  same target, "the free space farthest from the pursuers". Ours (`algorithms.md` 2.5): the
+  target is the cell farthest from the pursuers among those the evader reaches first (path
+  length scaled by the speed ratio, with a margin), the far end of its Voronoi region; the
+  farthest cell overall would often lie beyond the pursuers, and an evader walking there
+  walked into them.
 * ``static``: the evader stays where it starts.
 * ``random`` (Vidal et al.'s random evader): wanders between random destinations, ignoring
   the pursuers.
@@ -37,13 +40,6 @@ def _distances(
     d = cells.distances_from([me, *pursuers])
     d_p = d[1:].min(axis=0) if pursuers else np.full(cells.n_nodes, np.inf)
     return d[0], d_p
-
-
-def hide_target(cells: BeliefGrid, me: Point, pursuers: list[Point]) -> Point:
-    """The reachable cell farthest (path length) from the nearest pursuer."""
-    d_e, d_p = _distances(cells, me, pursuers)
-    score = np.where(np.isfinite(d_e), np.where(np.isfinite(d_p), d_p, 1e9), -np.inf)
-    return cells.xy(int(np.argmax(score)))
 
 
 def flee_target(

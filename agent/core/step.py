@@ -611,10 +611,8 @@ def _evader_decide(state: AgentState, now: float) -> tuple[AgentState, tuple[flo
     if goal is None or state.phase != phase or now - state.goal_s >= every:
         if policy == "smart":
             goal = evasion.smart_target(ctx.cells, here, hunters, ratio, ctx.config.sim.camera_range_m)
-        elif phase == "flee":
-            goal = evasion.flee_target(ctx.cells, here, hunters, ratio)
         else:
-            goal = evasion.hide_target(ctx.cells, here, hunters)
+            goal = evasion.flee_target(ctx.cells, here, hunters, ratio)
         state.goal_s = now
     state.phase = phase
     radius = g.capture_radius_m + EVADER_CYCLE_MARGIN_M
