@@ -221,10 +221,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"SICK LMS 2xx, {VARIANT.values} values per scan ({VARIANT.fov_deg}°/0.5°, mm)")
     for chunk in (4096, 64, 1):
         n = args.decode_scans if chunk >= 64 else max(1, args.decode_scans // 10)
-        what = f"reader (framing + CRC) + decode_measurements, {chunk:4d}-byte reads"
-        print(f"decode, {what}: {bench_decode(n, chunk):8.0f} scans/s")
-    what = "decode_measurements alone".ljust(len(what))
-    print(f"decode, {what}: {bench_decode_only(args.decode_scans):8.0f} scans/s")
+        what = f"reader (framing + CRC) + decode_measurements, {chunk:4d}-byte reads:"
+        print(f"decode, {what} {bench_decode(n, chunk):8.0f} scans/s")
+    what = "decode_measurements alone:".ljust(len(what))
+    print(f"decode, {what} {bench_decode_only(args.decode_scans):8.0f} scans/s")
 
     expected = 1.0 / scan_period_s(VARIANT, args.baud)
     if args.rate_scans >= 2:
