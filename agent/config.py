@@ -1,9 +1,12 @@
 """Configuration: frozen dataclasses, loaded from TOML and validated in one place.
 
 A config file has a ``[game]`` table (shared by the team), a ``[robot]`` table (this robot's
-limits and start pose), ``[sim]`` for the simulated world and ``[zenoh]`` whose keys are Zenoh
+limits and start pose), ``[laser]`` and ``[camera]`` for this robot's SICK LMS and PTZ camera
+(robot mode only), ``[sim]`` for the simulated world and ``[zenoh]`` whose keys are Zenoh
 config paths (``"scouting/multicast/enabled" = false``). Unknown keys are errors, so a typo
-never silently falls back to a default. Command-line flags override file values.
+never silently falls back to a default; TOML has no null, so an optional key (``laser.port``,
+``camera.video``, ``camera.hfov_deg``) is "unset" by leaving it out. Command-line flags override
+file values (``--laser`` the laser port, ``--camera`` the camera's video source).
 """
 
 from __future__ import annotations
@@ -11,7 +14,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+import types
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +25,14 @@ EVADER_POLICIES = ("limit-cycle", "static", "random", "smart")
 SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on an emulated robot
 SIM_LASERS = ("sim", "mobilesim", "sick")  # simulated, MobileSim's laser over P2OS, emulated SICK LMS
 SIM_DETECTORS = ("oracle", "camera")  # the world's detector model, or rendered images + marker detection
+# What the drivers accept (agent.drivers.sick_lms / ptz_camera; tests/test_robot_config.py checks
+# they agree, so loading a config never imports pyserial or OpenCV).
+LMS_BAUDS = (9600, 19200, 38400, 500000)  # 38400 is the RS-232 maximum; 500000 needs RS-422
+LMS_VARIANTS = ((180, 1.0), (180, 0.5), (100, 1.0), (100, 0.5), (100, 0.25))  # (fov_deg, resolution_deg)
+LMS_UNITS = ("mm", "cm", "dm")  # mm: 8.191 m maximum range (13-bit values), cm: 81.91 m
+LASER_MOBILESIM = "mobilesim"  # laser.port / --laser: MobileSim's laser over the P2OS link
+PTZ_MODELS = ("evi-d30", "evi-d70", "vc-c4")  # Sony EVI-D30/D31, EVI-D70 (VISCA), Canon VC-C4
+PTZ_AUX_PORTS = {"aux": 1, "aux1": 1, "aux2": 2}  # camera.control on the robot's AUX port (P2OS)
 
 
 class ConfigError(ValueError):
@@ -93,6 +106,60 @@ class SimConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class LaserConfig:
+    """This robot's SICK LMS 200/291 (robot mode; ``--laser`` overrides ``port``).
+
+    ``port`` is a pyserial URL (``/dev/sicklms0``, ``rfc2217://host:port``, ``socket://host:port``)
+    or ``"mobilesim"`` for MobileSim's laser over the P2OS link (which keeps MobileSim's own
+    geometry: the other keys are for a SICK); left out, the robot has no laser unless ``--laser``
+    names one. ``baud`` is the operating rate the driver switches the LMS to (bits/s): 38400 on
+    RS-232, 500000 on RS-422 (9600 and 19200 also work). ``fov_deg`` (100 or 180) and
+    ``resolution_deg`` (1, 0.5, or 0.25 at 100°) are the scan variant. ``units`` of the range
+    values: ``"mm"`` (8.191 m maximum range), ``"cm"`` (81.91 m) or ``"dm"``. The mount is the
+    scan centre on the robot: metres forward (``mount_x_m``) and left (``mount_y_m``) of the
+    robot's centre of rotation, and the direction of the scan's 0° beam in degrees CCW from the
+    robot's heading (``mount_theta_deg``).
+    """
+
+    port: str | None = None
+    baud: int = 38400
+    fov_deg: int = 180
+    resolution_deg: float = 0.5
+    units: str = "mm"
+    mount_x_m: float = 0.0
+    mount_y_m: float = 0.0
+    mount_theta_deg: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class CameraConfig:
+    """This robot's PTZ camera (robot mode; ``--camera`` overrides ``video``).
+
+    ``video`` is the OpenCV ``VideoCapture`` source: a device index (``0``), a V4L2 path
+    (``/dev/ptzcam0``) or a stream URL; left out, the robot has no camera unless ``--camera``
+    names one. ``model``: ``"evi-d30"`` (Sony EVI-D30/D31), ``"evi-d70"`` (Sony EVI-D70) or
+    ``"vc-c4"`` (Canon VC-C4). ``control`` is where the camera's serial control line is:
+    ``"aux"`` (the robot's AUX1 port, through P2OS), ``"aux2"``, or a host serial port or
+    pyserial URL (``/dev/ttyUSB1``; 9600 baud 8N1). Frames are delivered at ``width_px`` x
+    ``height_px`` (pixels; resized if the capture gives another size). ``hfov_deg`` is the
+    horizontal field of view at the widest zoom in degrees (left out: the model's datasheet
+    value; calibrate it on the camera with its capture card). ``inverted_mount``: the camera hangs
+    upside down. ``command_interval_s`` paces control commands (seconds; cameras are slow), and
+    detections farther than ``max_range_m`` (metres) are dropped.
+    """
+
+    video: str | int | None = None
+    model: str = "evi-d30"
+    control: str = "aux"
+    width_px: int = 320
+    height_px: int = 240
+    hfov_deg: float | None = None
+    inverted_mount: bool = False
+    command_interval_s: float = 0.3
+    max_range_m: float = 8.0
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     """Everything one process needs; ``zenoh`` maps Zenoh config paths to JSON values."""
 
@@ -100,32 +167,115 @@ class Config:
     robot: RobotConfig = field(default_factory=RobotConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     zenoh: dict[str, Any] = field(default_factory=dict)
+    laser: LaserConfig = field(default_factory=LaserConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
 
 
-_SECTIONS: dict[str, type] = {"game": GameConfig, "robot": RobotConfig, "sim": SimConfig}
+_SECTIONS: dict[str, type] = {
+    "game": GameConfig,
+    "robot": RobotConfig,
+    "sim": SimConfig,
+    "laser": LaserConfig,
+    "camera": CameraConfig,
+}
+
+
+def _key_types(cls: type) -> dict[str, tuple[type, ...]]:
+    """The types each key of a section accepts (``X | None`` accepts X: TOML has no null)."""
+    out: dict[str, tuple[type, ...]] = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        members = typing.get_args(hint) if isinstance(hint, types.UnionType) else (hint,)
+        out[name] = tuple(t for t in members if t is not type(None))
+    return out
+
+
+def _accepts(kind: type, value: Any) -> bool:
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind in (int, str):
+        return isinstance(value, kind) and not isinstance(value, bool)
+    return isinstance(value, kind)
 
 
 def _build(cls: type, table: dict[str, Any], where: str) -> Any:
-    known = {f.name: f for f in fields(cls)}
+    known = _key_types(cls)
     kwargs: dict[str, Any] = {}
     for key, value in table.items():
         if key not in known:
             raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(known))})")
-        default = getattr(cls(), key)
-        if isinstance(default, bool) or not isinstance(default, (int, float, str)):
-            ok = isinstance(value, type(default))
-        elif isinstance(default, float):
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, type(default)) and not isinstance(value, bool)
-        if not ok:
-            raise ConfigError(f"{where}.{key}: expected {type(default).__name__}, got {value!r}")
-        kwargs[key] = float(value) if isinstance(default, float) else value
+        kind = next((t for t in known[key] if _accepts(t, value)), None)
+        if kind is None:
+            expected = " or ".join(t.__name__ for t in known[key])
+            raise ConfigError(f"{where}.{key}: expected {expected}, got {value!r}")
+        kwargs[key] = float(value) if kind is float else value
     return cls(**kwargs)
 
 
+def _laser_checks(la: LaserConfig) -> list[tuple[bool, str]]:
+    bauds = ", ".join(map(str, LMS_BAUDS))
+    fovs = sorted({f for f, _ in LMS_VARIANTS})
+    at_fov = [r for f, r in LMS_VARIANTS if f == la.fov_deg]
+    return [
+        (
+            la.port is None or la.port.strip() != "",
+            "laser.port must be a serial port or URL, or 'mobilesim' (leave it out for no laser)",
+        ),
+        (
+            la.baud in LMS_BAUDS,
+            f"laser.baud = {la.baud} is not an LMS rate: one of {bauds} (38400 on RS-232, 500000 on RS-422)",
+        ),
+        (la.fov_deg in fovs, f"laser.fov_deg = {la.fov_deg}: the LMS scans 100 or 180 degrees"),
+        (
+            not at_fov or la.resolution_deg in at_fov,
+            f"laser.resolution_deg = {la.resolution_deg:g} is not available at {la.fov_deg} degrees: "
+            f"use {' or '.join(f'{r:g}' for r in at_fov)}",
+        ),
+        (la.units in LMS_UNITS, f"laser.units = {la.units!r}: one of {', '.join(LMS_UNITS)}"),
+        (
+            all(math.isfinite(v) and abs(v) <= 1.0 for v in (la.mount_x_m, la.mount_y_m)),
+            "laser.mount_x_m and laser.mount_y_m are metres from the robot's centre (within 1 m)",
+        ),
+        (
+            math.isfinite(la.mount_theta_deg) and abs(la.mount_theta_deg) <= 180.0,
+            "laser.mount_theta_deg must be in [-180, 180] degrees",
+        ),
+    ]
+
+
+def _camera_checks(c: CameraConfig) -> list[tuple[bool, str]]:
+    video_ok = (
+        c.video is None
+        or (isinstance(c.video, int) and c.video >= 0)
+        or (isinstance(c.video, str) and c.video.strip() != "")
+    )
+    control = c.control.strip().lower()
+    return [
+        (
+            video_ok,
+            "camera.video must be a device index (0), a V4L2 path or a stream URL "
+            "(leave it out for no camera)",
+        ),
+        (c.model in PTZ_MODELS, f"camera.model = {c.model!r}: one of {', '.join(PTZ_MODELS)}"),
+        (
+            control in PTZ_AUX_PORTS or (control != "" and not control.startswith("aux")),
+            f"camera.control = {c.control!r}: 'aux' (AUX1), 'aux2' or a serial port / pyserial URL",
+        ),
+        (
+            0 < c.width_px <= 4096 and 0 < c.height_px <= 4096,
+            "camera.width_px and camera.height_px must be in 1..4096 pixels",
+        ),
+        (
+            c.hfov_deg is None or 0.0 < c.hfov_deg < 180.0,
+            "camera.hfov_deg must be in (0, 180) degrees (leave it out for the model's value)",
+        ),
+        (c.command_interval_s > 0, "camera.command_interval_s must be positive"),
+        (c.max_range_m > 0, "camera.max_range_m must be positive"),
+    ]
+
+
 def validate(cfg: Config) -> Config:
-    """Check ranges that would make a game meaningless; returns ``cfg`` unchanged."""
+    """Check ranges that would make a game meaningless, or that a driver cannot do; returns
+    ``cfg`` unchanged."""
     g, r, s = cfg.game, cfg.robot, cfg.sim
     checks = [
         (g.capture_radius_m > 2 * r.radius_m * 0.5, "game.capture_radius_m must exceed a robot radius"),
@@ -149,6 +299,8 @@ def validate(cfg: Config) -> Config:
             g.game_id.replace("-", "").replace("_", "").isalnum(),
             "game.game_id must be alphanumeric (- and _ allowed)",
         ),
+        *_laser_checks(cfg.laser),
+        *_camera_checks(cfg.camera),
     ]
     for ok, msg in checks:
         if not ok:

@@ -2,9 +2,16 @@
 
 ``pe-agent --role pursuer --id 1 --base /dev/pioneer0 --laser /dev/sicklms0 --camera 0``
 opens the P2OS base, the laser (MobileSim's over the P2OS link, or a SICK LMS on its own
-port) and optionally the PTZ camera (control line on the robot's AUX port), joins the team
-over Zenoh and ticks the same core as the simulation at 10 Hz. Interrupting it (Ctrl-C,
-SIGTERM from systemd) stops the robot, disables the motors and leaves the team cleanly.
+port) and optionally the PTZ camera (control line on the robot's AUX port or a host serial
+port), joins the team over Zenoh and ticks the same core as the simulation at 10 Hz.
+Interrupting it (Ctrl-C, SIGTERM from systemd) stops the robot, disables the motors and leaves
+the team cleanly.
+
+The laser and camera are set up from the config's ``[laser]`` and ``[camera]`` tables (baud,
+scan variant, units, mount; model, control line, resolution, field of view); ``--laser`` and
+``--camera`` override only the laser's port and the camera's video source, so a robot's config
+file can name its devices and the command line can point one run elsewhere (``none`` runs
+without the device the file names, e.g. ``--laser mobilesim --camera none`` on MobileSim).
 
 The start pose in the team frame is the map's ``RobotHome`` labelled ``<role><id>`` (as in
 the built-in map; MobileSim starts robots at a RobotHome), else the ``[robot]`` start pose
@@ -14,19 +21,34 @@ of the config.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import threading
 
 import zenoh
 
-from agent.config import Config
+from agent.config import (
+    LASER_MOBILESIM,
+    PTZ_AUX_PORTS,
+    CameraConfig,
+    Config,
+    ConfigError,
+    LaserConfig,
+    with_overrides,
+)
 from agent.core.step import build_context, initial_state
 from agent.core.types import Pose2, RobotId
 from agent.drivers.base import CameraDriver, LaserDriver
-from agent.drivers.p2os import MobileSimLaser, P2osBase
-from agent.drivers.ptz_camera import AuxControlLine, PtzCameraConfig, PtzCameraDriver
-from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
+from agent.drivers.p2os import MobileSimLaser, P2osBase, P2osConnection
+from agent.drivers.ptz_camera import (
+    AuxControlLine,
+    PtzCameraConfig,
+    PtzCameraDriver,
+    PtzModelName,
+    parse_video_source,
+)
+from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver, Units
 from agent.maps.loader import load_map
 from agent.runtime import AgentRunner, map_path_for, run_realtime, save_team_map
 from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
@@ -44,8 +66,95 @@ def start_pose(config: Config, me: RobotId, map_poses: dict[str, Pose2]) -> Pose
     return Pose2(r.start_x_m, r.start_y_m, math.radians(r.start_theta_deg))
 
 
+NO_DEVICE = "none"
+"""``--laser none`` / ``--camera none``: run without the laser or camera the config file names."""
+
+
+def with_driver_flags(config: Config, laser: str | None = None, camera: str | None = None) -> Config:
+    """``config`` with ``--laser`` as ``laser.port`` and ``--camera`` as ``camera.video``
+    (flags not given, or empty, leave the file's values; ``none`` removes the device);
+    validated like the file."""
+    if laser == NO_DEVICE:
+        config = dataclasses.replace(config, laser=dataclasses.replace(config.laser, port=None))
+    if camera == NO_DEVICE:
+        config = dataclasses.replace(config, camera=dataclasses.replace(config.camera, video=None))
+    port = laser if laser != NO_DEVICE else None
+    video = parse_video_source(camera) if camera and camera != NO_DEVICE else None
+    return with_overrides(with_overrides(config, "laser", port=port or None), "camera", video=video)
+
+
+def sick_lms_config(laser: LaserConfig) -> SickLmsConfig:
+    """The SICK LMS driver's configuration for a ``[laser]`` table with a port."""
+    if laser.port is None or laser.port == LASER_MOBILESIM:
+        raise ConfigError("laser.port must name the SICK LMS's serial port (or give --laser)")
+    try:
+        return SickLmsConfig(
+            port=laser.port,
+            baud=laser.baud,
+            fov_deg=laser.fov_deg,
+            resolution_deg=laser.resolution_deg,
+            units=Units[laser.units.upper()],
+            mount=Pose2(laser.mount_x_m, laser.mount_y_m, math.radians(laser.mount_theta_deg)),
+        )
+    except (KeyError, ValueError) as e:  # validate() should have caught it: say which table
+        raise ConfigError(f"[laser]: {e}") from e
+
+
+def aux_port(camera: CameraConfig) -> int | None:
+    """The robot's AUX port number the camera's control line is on, None for a host port."""
+    return PTZ_AUX_PORTS.get(camera.control.strip().lower())
+
+
+def ptz_camera_config(camera: CameraConfig) -> PtzCameraConfig:
+    """The PTZ camera driver's configuration for a ``[camera]`` table with a video source."""
+    if camera.video is None:
+        raise ConfigError("camera.video must name the camera's video source (or give --camera)")
+    try:
+        model = PtzModelName(camera.model)
+    except ValueError as e:
+        raise ConfigError(f"camera.model: {e}") from e
+    return PtzCameraConfig(
+        model=model,
+        video=parse_video_source(camera.video),
+        width_px=camera.width_px,
+        height_px=camera.height_px,
+        hfov_wide_deg=camera.hfov_deg,
+        serial_url=None if aux_port(camera) is not None else camera.control.strip(),
+        inverted_mount=camera.inverted_mount,
+        command_interval_s=camera.command_interval_s,
+        max_range_m=camera.max_range_m,
+    )
+
+
+def open_laser(config: Config, connection: P2osConnection) -> LaserDriver | None:
+    """The laser of ``config.laser``: MobileSim's over ``connection``, a SICK LMS, or none."""
+    port = config.laser.port
+    if port is None:
+        return None
+    if port == LASER_MOBILESIM:
+        return MobileSimLaser(connection)
+    return SickLmsDriver(sick_lms_config(config.laser))
+
+
+def open_camera(config: Config, connection: P2osConnection) -> CameraDriver | None:
+    """The PTZ camera of ``config.camera`` (None without a video source); its control line on
+    the robot's AUX port through ``connection``, or on the host serial port it names."""
+    if config.camera.video is None:
+        return None
+    cfg = ptz_camera_config(config.camera)
+    n = aux_port(config.camera)
+    if n is None:
+        return PtzCameraDriver.open(cfg)
+    aux = AuxControlLine(
+        lambda data: connection.send_aux(data, aux=n), lambda count: connection.request_aux(count, aux=n)
+    )
+    connection.on_aux(aux.feed, aux=n)
+    return PtzCameraDriver.open(cfg, aux=aux)
+
+
 def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threading.Event) -> int:
     """Run until ``stop`` is set; returns the exit code (0 clean stop, 2 error)."""
+    config = with_driver_flags(config, laser=args.laser, camera=args.camera)
     grid = load_map(config.game.map)
     start = start_pose(config, me, {p.label: p.pose for p in grid.poses})
     log.warning(
@@ -64,15 +173,8 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
     camera: CameraDriver | None = None
     runner: AgentRunner | None = None
     try:
-        if args.laser == "mobilesim":
-            laser = MobileSimLaser(base.connection)
-        elif args.laser:
-            laser = SickLmsDriver(SickLmsConfig(port=args.laser))
-        if args.camera is not None:
-            aux = AuxControlLine(base.connection.send_aux, base.connection.request_aux)
-            base.connection.on_aux(aux.feed)
-            video: str | int = int(args.camera) if str(args.camera).isdigit() else args.camera
-            camera = PtzCameraDriver.open(PtzCameraConfig(video=video), aux=aux)
+        laser = open_laser(config, base.connection)
+        camera = open_camera(config, base.connection)
         session = zenoh.open(
             make_zenoh_config(
                 config.zenoh,
