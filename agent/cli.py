@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --sim: world and agents in one process, no Zenoh, as fast as possible",
     )
     g = p.add_argument_group("game")
-    g.add_argument("--config", type=Path, help="TOML config file ([game], [robot], [sim], [zenoh])")
+    g.add_argument("--config", type=Path, help="TOML config file ([game], [robot], [sim], [laser], [camera], [zenoh])")
     g.add_argument("--map", help="built-in map name (corridor) or an ARIA .map / ROS .yaml file")
     g.add_argument("--pursuers", type=int, help="number of pursuers in a simulated game (default 2)")
     g.add_argument("--seed", type=int, help="seed of the simulated world (default 0)")
@@ -101,13 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument(
         "--laser",
-        help="robot: 'mobilesim' (laser over the P2OS link) or a SICK LMS port; "
+        help="robot: 'mobilesim' (laser over the P2OS link), a SICK LMS port (overrides [laser] "
+        "port; the rest of [laser] still applies) or 'none'; "
         "--sim: sim (default), mobilesim or sick (the SICK driver and emulator)",
     )
     g.add_argument(
         "--camera",
         metavar="DEVICE",
-        help="robot: the PTZ camera's video source (index, /dev/videoN or URL); control on AUX",
+        help="robot: the PTZ camera's video source (index, /dev/videoN or URL; overrides [camera] "
+        "video, the control line comes from [camera] control) or 'none'",
     )
     g.add_argument(
         "--detector",
@@ -194,9 +196,6 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error("--camera is for robot mode; with --sim use --detector camera")
     if not args.sim and args.role is None:
         p.error("give --sim for a simulated game, or --role and --id to run one robot's agent")
-    if not args.sim and args.localization == "slam" and not args.laser:
-        p.error("--localization slam needs a laser (--laser mobilesim or a SICK port); "
-                "without one use --localization odometry")
     if args.pursuers is not None and args.pursuers < 1:
         p.error("--pursuers must be at least 1")
     if args.max_time is not None and args.max_time <= 0:
@@ -242,8 +241,13 @@ def _run_robot(config: Config, args: argparse.Namespace) -> int:
     """One agent on real hardware (drivers from the robot's config and the command line)."""
     if not args.base:
         raise ConfigError("robot mode needs the base port: --base /dev/ttyS0 (or socket://host:8101)")
-    from agent.robot import run_robot
+    from agent.robot import run_robot, with_driver_flags
 
+    if args.localization == "slam" and with_driver_flags(config, laser=args.laser).laser.port is None:
+        raise ConfigError(
+            "--localization slam needs a laser: [laser] port in the config, --laser mobilesim or a "
+            "SICK port; without one use --localization odometry"
+        )
     stop = threading.Event()
     _install_signal_handlers(stop)
     return run_robot(config, args, RobotId(Role(args.role), args.id), stop)

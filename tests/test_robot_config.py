@@ -353,3 +353,27 @@ def test_ptz_camera_control_on_a_host_serial_port(tmp_path: Path) -> None:
     finally:
         if cam is not None:
             cam.close()
+
+
+@pytest.mark.parametrize(
+    ("table", "flags", "refused"),
+    [
+        ("", [], True),  # SLAM (the default) with no laser anywhere
+        ("", ["--laser", "none"], True),
+        ("[laser]\nport = '/dev/sicklms0'\n", ["--laser", "none"], True),
+        ("[laser]\nport = '/dev/sicklms0'\n", [], False),  # the laser named only in the file
+        ("", ["--localization", "odometry"], False),
+    ],
+)
+def test_slam_needs_a_laser_from_the_file_or_the_command_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], table: str, flags: list[str], refused: bool
+) -> None:
+    """Robot mode refuses SLAM without a laser before touching hardware; a laser named in the
+    config file alone is enough (the systemd unit passes no --laser). A missing base port is
+    the error otherwise, so no device is ever opened here."""
+    p = write(tmp_path, table)
+    argv = ["--config", str(p), "--role", "pursuer", "--id", "1", "--base", str(tmp_path / "ttyNONE"), *flags]
+    assert main([*argv, "--no-multicast-scouting"]) == 2
+    err = capsys.readouterr().err
+    assert ("needs a laser" in err) == refused
+    assert ("ttyNONE" in err) == (not refused)
