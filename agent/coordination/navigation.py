@@ -233,10 +233,10 @@ def carrot_index(
 
 def drive_to(pose: Pose2, target: Point, v_max: float, w_max: float, cfg: FollowerConfig,
              stop_at_m: float = 0.0) -> tuple[float, float]:
-    """Unicycle command (v, w) that turns toward ``target`` and drives when roughly facing it.
-
-    Speed falls off within 1 m of a target that is also the goal (``stop_at_m`` > 0 stops
-    that far short of it).
+    """Unicycle command (v, w) that turns toward ``target`` and drives when roughly facing it:
+    turns in place beyond ``cfg.turn_in_place_rad`` of heading error, else v = v_max cos^2(error).
+    With ``stop_at_m`` > 0 the speed falls off linearly (1/s) to zero that far short of the
+    target.
     """
     dx, dy = target[0] - pose.x_m, target[1] - pose.y_m
     dist = math.hypot(dx, dy)
