@@ -1,5 +1,6 @@
-"""Marker detection on rendered images: bearing, range, occlusion, distractors, timing; camera
-detection in a whole lock-step game; the camera benchmark's scoring and game mode."""
+"""Marker detection on rendered images: bearing, range, occlusion, distractors, laser support
+(posters on walls, evaders near walls or behind teammates), timing; camera detection in a whole
+lock-step game; the camera benchmark's scoring and game mode."""
 
 from __future__ import annotations
 
@@ -15,11 +16,16 @@ from agent.config import load_config
 from agent.core.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, RobotId, Role
 from agent.drivers.base import CameraDriver
 from agent.estimation.marker_detection import (
+    SIDE_NEARER,
     CameraModel,
+    LaserSupport,
     MarkerConfig,
     MarkerDetector,
+    ScanPoints,
     detection_to_map,
+    laser_support,
     range_from_scan,
+    robot_bulge,
 )
 from agent.maps.grid import OCCUPIED, OccupancyGrid
 from agent.maps.loader import load_map
@@ -198,6 +204,185 @@ def test_marker_coloured_distractor_with_the_wrong_geometry_loses(
     best = both.detections[0]
     assert abs(best.bearing_rad - bearing) <= math.radians(1.0) and best.confidence > 0.5
     assert all(d.confidence < best.confidence - 0.3 for d in both.detections[1:])
+
+
+# --- laser support: posters on walls, evaders near walls or behind teammates -----------------
+
+FAR_WALL_X = 13.95  # inner face of room()'s east wall
+
+
+def _reported(dset: DetectionSet) -> list[tuple[float, float | None, float]]:
+    return [(round(math.degrees(d.bearing_rad), 1), d.range_m, round(d.confidence, 2))
+            for d in dset.detections]
+
+
+@pytest.mark.parametrize("dist", [1.5, 3.0, 5.0, 7.0])
+@pytest.mark.parametrize("gap", [0.05, 0.3])
+@pytest.mark.parametrize("lateral", [0.0, 1.0])
+def test_marker_coloured_poster_on_a_wall_at_marker_height_is_not_reported(
+    dist: float, gap: float, lateral: float
+) -> None:
+    """A poster of the marker's own colour, size and height, ``gap`` in front of a wall: colour,
+    shape, size and row all fit, but the laser at its bearing sees a long wall, not a robot."""
+    px = FAR_WALL_X - gap
+    robot = Pose2(px - dist, 5.0, 0.0)
+    poster = Distractor(px, 5.0 + lateral, 0.25, 0.2, 0.3, MARKER_YELLOW)
+    dset = detect_scene(room(), robot, [], (poster,), pan=math.atan2(lateral, dist))
+    assert all(d.confidence < 0.5 for d in dset.detections), _reported(dset)
+
+
+@pytest.mark.parametrize("view_deg", [20.0, 35.0, 60.0])
+@pytest.mark.parametrize("dist", [3.0, 6.0])
+def test_poster_on_a_wall_seen_at_an_angle_is_not_reported(view_deg: float, dist: float) -> None:
+    """The same poster on a side wall seen obliquely: neighbouring beams on the wall are far apart
+    in range (grazing), yet the returns continue a straight line, so it is still a wall."""
+    py = 9.95 - 0.2
+    a = math.radians(view_deg)
+    robot = Pose2(7.0 - dist * math.cos(a), py - dist * math.sin(a), a)
+    poster = Distractor(7.0, py, 0.25, 0.2, 0.3, MARKER_YELLOW)
+    dset = detect_scene(room(), robot, [], (poster,))
+    assert all(d.confidence < 0.5 for d in dset.detections), _reported(dset)
+
+
+@pytest.mark.parametrize(
+    ("size", "bottom"),
+    [((0.12, 0.1), 0.35), ((0.5, 0.4), 0.2), ((0.25, 0.25), 0.15)],
+    ids=["small-looks-beyond-the-wall", "big-looks-nearer", "low-poster-on-the-laser-plane"],
+)
+def test_posters_whose_size_disagrees_with_the_laser_stay_low(
+    size: tuple[float, float], bottom: float
+) -> None:
+    """A poster that looks farther than the wall it hangs on (the 'occluder' is a wall: nothing
+    stands behind it), one that looks much nearer than the laser says (a printed, far blob), and
+    one low enough that the laser sees it as a bump on the wall: none is reported."""
+    robot = Pose2(FAR_WALL_X - 0.1 - 4.0, 5.0, 0.0)
+    poster = Distractor(FAR_WALL_X - 0.1, 5.0, *size, bottom, MARKER_YELLOW)
+    dset = detect_scene(room(), robot, [], (poster,))
+    assert all(d.confidence < 0.5 for d in dset.detections), _reported(dset)
+
+
+@pytest.mark.parametrize("dist", [1.5, 3.0, 5.0, 7.5])
+@pytest.mark.parametrize("lateral", [0.0, 2.0])
+def test_evader_close_to_a_wall_keeps_its_confidence(dist: float, lateral: float) -> None:
+    """An evader whose centre is 0.25 m from the wall behind it (its front ~0.45 m nearer than
+    the wall) stands out of the wall in the laser: detected, laser-ranged, confident; the same
+    scene with a poster at the same spot instead is not."""
+    ex = FAR_WALL_X - 0.25
+    robot = Pose2(ex - dist, 5.0, 0.0)
+    evader = evader_at(ex, 5.0 + lateral)
+    pan = math.atan2(lateral, dist)
+    dset = detect_scene(room(), robot, [evader], pan=pan, seed=int(dist * 10))
+    bearing, rng_m = truth_polar(robot, evader.pose)
+    best = dset.detections[0]
+    assert abs(best.bearing_rad - bearing) <= math.radians(1.0) and best.confidence > 0.5
+    assert best.range_m is not None and abs(best.range_m - rng_m) <= 0.1 + 0.02 * rng_m
+    poster = Distractor(ex, 5.0 + lateral, 0.25, 0.2, 0.3, MARKER_YELLOW)
+    alone = detect_scene(room(), robot, [], (poster,), pan=pan, seed=int(dist * 10))
+    assert all(d.confidence < 0.5 for d in alone.detections), _reported(alone)
+
+
+@pytest.mark.parametrize("dist", [1.5, 3.0, 6.0])
+def test_evader_beside_a_teammate_or_along_a_wall_is_reported(dist: float) -> None:
+    """At a capture the evader stands next to a pursuer, or it drives along a wall: its laser
+    cluster touches something of its own depth on one side but it is still a robot."""
+    robot = Pose2(1.5, 5.0, 0.0)
+    evader = evader_at(1.5 + dist, 5.0)
+    for lateral in (0.46, -0.5):
+        mate = RenderedRobot(Pose2(1.5 + dist, 5.0 + lateral, 0.0))
+        best = detect_scene(room(), robot, [evader, mate], seed=int(dist * 10)).detections[0]
+        assert best.confidence > 0.5 and best.bearing_rad == pytest.approx(0.0, abs=0.01)
+        assert best.range_m == pytest.approx(dist, abs=0.1)
+    robot = Pose2(1.5, 9.95 - 0.55, 0.0)
+    evader = evader_at(1.5 + dist, 9.95 - 0.25)  # centre 0.25 m from the north wall
+    bearing, rng_m = truth_polar(robot, evader.pose)
+    best = detect_scene(room(), robot, [evader], pan=bearing, seed=int(dist * 10)).detections[0]
+    assert best.confidence > 0.5 and abs(best.bearing_rad - bearing) <= math.radians(1.0)
+    assert best.range_m == pytest.approx(rng_m, abs=0.1)
+
+
+@pytest.mark.parametrize("dist", [1.5, 3.0, 4.5])
+def test_robot_bulge_finds_robots_touching_something_not_walls(dist: float) -> None:
+    """Two robots touching make one long laser cluster; the returns at the evader's bearing
+    still bulge like its round front, which a flat wall's never do."""
+    cfg = MarkerConfig()
+    robot = Pose2(1.5, 5.0, 0.0)
+    pair = [RenderedRobot(Pose2(1.5 + dist, 5.0, 0.0)), RenderedRobot(Pose2(1.55 + dist, 5.4, 0.0))]
+    for seed in range(3):
+        scan = simulate_scan(room(), robot, pair, n_beams=181, rng=np.random.default_rng(seed))
+        assert robot_bulge(ScanPoints.from_scan(scan), 0.0, cfg)
+        wall = simulate_scan(room(), Pose2(FAR_WALL_X - dist, 5.0, 0.0), n_beams=181,
+                             rng=np.random.default_rng(seed))
+        assert not robot_bulge(ScanPoints.from_scan(wall), 0.0, cfg)
+
+
+@pytest.mark.parametrize("evader_dist", [3.0, 5.0, 7.0])
+@pytest.mark.parametrize("mate_frac", [0.25, 0.5])
+@pytest.mark.parametrize("lateral", [0.0, 0.15, -0.3])
+def test_evader_partly_hidden_by_a_teammate_in_front_is_still_reported(
+    evader_dist: float, mate_frac: float, lateral: float
+) -> None:
+    """A teammate stands between the camera and the evader: the marker shows above its body but
+    the laser at that bearing hits the teammate. The evader is still reported, near its true
+    position: at the size-implied range with a σ that covers the error when the laser cannot see
+    it at all, at its own laser range when beams past the teammate reach its body."""
+    robot = Pose2(1.5, 5.0, 0.0)
+    evader = evader_at(robot.x_m + evader_dist, 5.0)
+    mate = RenderedRobot(Pose2(robot.x_m + max(1.2, mate_frac * evader_dist), 5.0 + lateral, 0.0))
+    dset = detect_scene(room(), robot, [evader, mate], seed=int(evader_dist * 10 + lateral * 100))
+    bearing, _ = truth_polar(robot, evader.pose)
+    best = dset.detections[0]
+    assert abs(best.bearing_rad - bearing) <= math.radians(1.0) and best.confidence >= 0.5
+    assert best.range_m is not None
+    xy, _ = detection_to_map(robot, best.bearing_rad, best.range_m, best.sigma_bearing_rad,
+                             best.sigma_range_m)
+    err = math.hypot(xy[0] - evader.pose.x_m, xy[1] - evader.pose.y_m)
+    assert err < 0.5
+    assert err <= 2.0 * best.sigma_range_m + 0.02, (err, best.sigma_range_m)
+
+
+def test_evader_behind_a_teammate_gets_a_wider_range_sigma() -> None:
+    """Size-implied ranges are coarser than laser ranges, and the detection says so."""
+    robot = Pose2(1.5, 5.0, 0.0)
+    evader = evader_at(7.5, 5.0)
+    free = detect_scene(room(), robot, [evader]).detections[0]
+    mate = RenderedRobot(Pose2(3.5, 5.0, 0.0))
+    hidden = detect_scene(room(), robot, [evader, mate]).detections[0]
+    assert hidden.sigma_range_m >= 2.0 * free.sigma_range_m
+    assert 0.5 <= hidden.confidence < free.confidence
+
+
+def _support(robots: list[RenderedRobot], robot: Pose2, bearing: float, grid: OccupancyGrid | None = None
+             ) -> LaserSupport | None:
+    scan = simulate_scan(grid or room(), robot, robots, n_beams=181, rng=np.random.default_rng(0))
+    return laser_support(ScanPoints.from_scan(scan), bearing, MarkerConfig())
+
+
+@pytest.mark.parametrize("dist", [1.0, 3.0, 6.0, 7.5])
+def test_laser_support_robot_in_front_of_a_wall_versus_the_wall(dist: float) -> None:
+    """1 deg beams (0.13 m apart at 7.5 m): a robot 0.25 m from the wall behind it is a short,
+    free-standing cluster; the wall beside it is a long surface."""
+    robot = Pose2(FAR_WALL_X - 0.25 - dist, 5.0, 0.0)
+    body = RenderedRobot(Pose2(FAR_WALL_X - 0.25, 5.0, 0.0))
+    sup = _support([body], robot, 0.0)
+    assert sup is not None and sup.score == 1.0, sup
+    assert 0.2 <= sup.width_m <= 0.6
+    wall = _support([body], robot, math.atan2(1.0, dist + 0.25))
+    assert wall is not None and wall.score == MarkerConfig().wall_support, wall
+    bare = _support([], robot, 0.0)
+    assert bare is not None and bare.score == MarkerConfig().wall_support, bare
+
+
+def test_laser_support_of_a_grazing_wall_and_of_a_gap() -> None:
+    """A wall seen nearly edge-on (range steps of ~0.5 m between beams) is still one surface; a
+    bit of far wall seen between two robots is no free-standing object."""
+    robot = Pose2(1.0, 9.95 - 0.6, 0.0)  # looking along the north wall, 0.6 m from it
+    sup = _support([], robot, math.atan2(0.6, 6.0))
+    assert sup is not None and sup.score == MarkerConfig().wall_support, sup
+    robot = Pose2(FAR_WALL_X - 6.0, 5.0, 0.0)
+    pair = [RenderedRobot(Pose2(FAR_WALL_X - 4.0, 5.0 + dy, 0.0)) for dy in (-0.3, 0.3)]
+    gap = _support(pair, robot, 0.0)
+    assert gap is not None and gap.sides == (SIDE_NEARER, SIDE_NEARER)
+    assert gap.score == MarkerConfig().wedged_support
 
 
 def test_without_laser_the_range_is_none() -> None:
