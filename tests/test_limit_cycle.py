@@ -62,6 +62,34 @@ def test_unicycle_controller_circles_a_moving_centre_within_limits() -> None:
     assert min(dists) > 0.65 and max(dists) < 0.95
 
 
+@pytest.mark.parametrize(("rel", "sigma"), [((0.3, 0.2), 1), ((1.5, -0.4), -1), ((-0.7, 0.9), 1), ((0.0, 2.5), -1)])
+def test_eq19_turn_rate_matches_finite_differences(rel: tuple[float, float], sigma: int) -> None:
+    """Eq. (19): facing along the flow, the commanded turn rate is the rate at which the
+    desired heading turns as the robot moves with the flow (and with a moving centre, with
+    f + u), computed here by finite differences of :func:`limit_cycle.heading`; the field's
+    Jacobian agrees with finite differences of the field."""
+    r, v_max, h = 0.8, 0.5, 1e-6
+    lam = v_max / r
+    j = lc._field_jacobian(rel[0], rel[1], sigma, r, lam)
+    for k, (dx, dy) in enumerate(((h, 0.0), (0.0, h))):
+        fp = lc.field(rel[0] + dx, rel[1] + dy, sigma, r, lam)
+        fm = lc.field(rel[0] - dx, rel[1] - dy, sigma, r, lam)
+        assert (fp[0] - fm[0]) / (2 * h) == pytest.approx(j[k], rel=1e-5, abs=1e-8)
+        assert (fp[1] - fm[1]) / (2 * h) == pytest.approx(j[2 + k], rel=1e-5, abs=1e-8)
+    for u in ((0.0, 0.0), (0.15, -0.1)):
+        centre = (0.0, 0.0)
+        fx, fy = lc.field(rel[0], rel[1], sigma, r, lam)
+        ux, uy = fx + u[0], fy + u[1]
+        pose = Pose2(rel[0], rel[1], math.atan2(uy, ux))
+        v, w = lc.control(pose, centre, u, sigma, r, v_max, w_max=10.0)
+        # the robot moves with the flow f while the centre moves with u: relative motion is f
+        dt = 1e-5
+        before = lc.heading(rel, centre, u, sigma, r, v_max)
+        after = lc.heading((rel[0] + fx * dt, rel[1] + fy * dt), centre, u, sigma, r, v_max)
+        assert w == pytest.approx(math.remainder(after - before, 2 * math.pi) / dt, rel=1e-3, abs=1e-6)
+        assert v == pytest.approx(min(v_max, math.hypot(ux, uy)))
+
+
 def test_role_rule_one_keeps_its_course_and_roles_swap() -> None:
     """Head-on, exactly one of the two avoids (the one farther from its destination); once it
     is avoiding, the other keeps its course; when only one is in the other's way, that one is
