@@ -9,9 +9,11 @@ progress from the world's status messages, prints a summary, and ends every chil
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -169,8 +171,6 @@ def _session(config: Config, args: argparse.Namespace) -> zenoh.Session:
 
 
 def _stop_on_signals() -> threading.Event:
-    import signal
-
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -320,12 +320,17 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
     try:
         final = _watch(config, args, seed_ep, procs, stop, Path(result_path))
     finally:
+        if stop.is_set():  # pass the interrupt on: each agent stops its robot and exits
+            for p in procs.values():
+                if p.poll() is None:
+                    p.send_signal(signal.SIGINT)
         _end_children(procs)
         scratch.cleanup()
         if opened is not None:
             opened[0].flush(timeout_sec=2.0)
     if final is None:
-        print("pe-agent: error: the world ended without a result", file=sys.stderr)
+        why = "interrupted, no result" if stop.is_set() else "the world ended without a result"
+        print(f"pe-agent: error: {why}", file=sys.stderr)
         return EXIT_ERROR
     result = GameResult(**{k: v for k, v in json.loads(final).items()})
     print(summary(result))
@@ -383,8 +388,11 @@ def _watch(
         session.close()
     if latest.get("result"):
         return str(latest["result"])
+    if stop.is_set():  # interrupted: the world is still playing, there is no result to wait for
+        return None
     # the status may have been missed; the world also wrote the result file
-    procs["world"].wait(timeout=10)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        procs["world"].wait(timeout=10)
     return result_path.read_text() if result_path.is_file() else None
 
 

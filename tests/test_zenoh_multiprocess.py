@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -171,3 +172,59 @@ def test_killing_a_pursuer_mid_game(tmp_path: Path) -> None:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def _children(pid: int) -> list[int]:
+    """PIDs of the direct children of ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc to find the child processes")
+def test_interrupting_the_launcher_stops_every_process() -> None:
+    """SIGINT to `pe-agent --sim` mid-game: the launcher passes it on, the world and every agent
+    exit, and it exits 2 saying it was interrupted, without a traceback."""
+    proc = subprocess.Popen(
+        [*CLI, "--sim", "--seed", "1", "--max-time", "200", "--no-multicast-scouting"],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    children: list[int] = []
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        lines: list[str] = []
+        playing = False
+        deadline = time.monotonic() + 60
+        for line in proc.stderr:  # progress lines go to stderr: the game is on
+            lines.append(line)
+            if line.startswith("t=") or time.monotonic() > deadline:
+                playing = line.startswith("t=")
+                break
+        assert playing, "".join(lines)[-2000:]
+        threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()  # type: ignore[arg-type]
+        children += _children(proc.pid)
+        assert len(children) == 4  # world + 3 agents
+        proc.send_signal(signal.SIGINT)
+        proc.stdout.read()
+        assert proc.wait(timeout=30) == 2
+        time.sleep(0.5)
+        err = "".join(lines)
+        assert "interrupted" in err and "Traceback" not in err, err[-2000:]
+        for pid in children:
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
+    finally:  # a failed test leaves nothing running
+        for pid in [proc.pid, *children]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        proc.wait(timeout=10)
