@@ -203,3 +203,16 @@ def test_three_pursuers_meeting_in_the_middle_pass_without_contact(tmp_path: Pat
     game, arrived = drive(tmp_path, 60.0, 12.0, homes, goals)
     assert set(arrived) == {P1, P2, P3}
     assert game.world.robot_robot_collisions == 0 and game.world.min_pursuer_separation_m > 0.6
+
+
+def test_pursuer_passes_a_parked_one_in_a_corridor(tmp_path: Path) -> None:
+    """A pursuer parked in the middle of a 2.4 m corridor (its target is where it stands): the
+    other gets past it to the far end, with no contact, no wall stall and no deadlock."""
+    walls = [(0.0, 2.8, 16.0, 2.8), (0.0, 5.2, 16.0, 5.2)]
+    homes = {P1: (1.0, 4.0, 0.0), P2: (8.0, 4.0, 90.0)}
+    game, arrived = drive(tmp_path, 60.0, 8.0, homes, {P1: (15.0, 4.0), P2: (8.0, 4.0)}, walls)
+    assert P1 in arrived and arrived[P1] < 60.0
+    parked = game.world.robots[P2].pose
+    assert math.dist((parked.x_m, parked.y_m), (8.0, 4.0)) < 0.3  # it kept its place
+    assert game.world.robot_robot_collisions == 0 and game.world.min_pursuer_separation_m > 0.55
+    assert sum(r.wall_collisions for r in game.world.robots.values()) == 0
