@@ -446,8 +446,11 @@ def _fold_lost(
         return state
     peers = {k: v for k, v in state.peers.items() if k not in lost}
     seen = {k: v for k, v in state.peer_seen_s.items() if k not in lost}
-    for r in lost:
-        log.append(("WARN", f"peer {r} lost; the team decides without it"))
+    for r in lost:  # after the game's end, peers leaving is expected
+        if state.game_over is None:
+            log.append(("WARN", f"peer {r} lost; the team decides without it"))
+        else:
+            log.append(("INFO", f"peer {r} left after the game's end"))
     state.peers, state.peer_seen_s = peers, seen
     state.lost = state.lost | frozenset(lost)
     return state
