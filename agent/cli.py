@@ -67,7 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --sim: world and agents in one process, no Zenoh, as fast as possible",
     )
     g = p.add_argument_group("game")
-    g.add_argument("--config", type=Path, help="TOML config file ([game], [robot], [sim], [laser], [camera], [zenoh])")
+    g.add_argument(
+        "--config", type=Path, help="TOML config file ([game], [robot], [sim], [laser], [camera], [zenoh])"
+    )
     g.add_argument("--map", help="built-in map name (corridor) or an ARIA .map / ROS .yaml file")
     g.add_argument("--pursuers", type=int, help="number of pursuers in a simulated game (default 2)")
     g.add_argument("--seed", type=int, help="seed of the simulated world (default 0)")
@@ -241,13 +243,8 @@ def _run_robot(config: Config, args: argparse.Namespace) -> int:
     """One agent on real hardware (drivers from the robot's config and the command line)."""
     if not args.base:
         raise ConfigError("robot mode needs the base port: --base /dev/ttyS0 (or socket://host:8101)")
-    from agent.robot import run_robot, with_driver_flags
+    from agent.robot import run_robot
 
-    if args.localization == "slam" and with_driver_flags(config, laser=args.laser).laser.port is None:
-        raise ConfigError(
-            "--localization slam needs a laser: [laser] port in the config, --laser mobilesim or a "
-            "SICK port; without one use --localization odometry"
-        )
     stop = threading.Event()
     _install_signal_handlers(stop)
     return run_robot(config, args, RobotId(Role(args.role), args.id), stop)

@@ -155,6 +155,11 @@ def open_camera(config: Config, connection: P2osConnection) -> CameraDriver | No
 def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threading.Event) -> int:
     """Run until ``stop`` is set; returns the exit code (0 clean stop, 2 error)."""
     config = with_driver_flags(config, laser=args.laser, camera=args.camera)
+    if args.localization == "slam" and config.laser.port is None:  # before any device opens
+        raise ConfigError(
+            "--localization slam needs a laser: [laser] port in the config, --laser mobilesim or a "
+            "SICK port; without one use --localization odometry"
+        )
     grid = load_map(config.game.map)
     start = start_pose(config, me, {p.label: p.pose for p in grid.poses})
     log.warning(

@@ -21,7 +21,7 @@ from agent.coordination import keys
 from agent.core.step import build_context, initial_state
 from agent.core.types import RobotId, Role
 from agent.drivers.base import BaseDriver, LaserDriver
-from agent.drivers.p2os import MobileSimLaser, P2osBase, P2osConfig
+from agent.drivers.p2os import MobileSimLaser, P2osBase
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.maps.loader import load_map
 from agent.runtime import AgentRunner, Visualizer, save_team_map
@@ -149,15 +149,13 @@ def _drivers(
     # every driver stamps on the world's clock, as the simulated ones do: SLAM looks up the
     # odometry at each scan's stamp, so scans and odometry must share one clock
     if "base" in ports:
-        cfg = P2osConfig(
-            ports["base"], sim_truth=truth, max_v_mps=config.robot.max_v_mps, max_w_radps=config.robot.max_w_radps
+        p2os = P2osBase.open(
+            ports["base"],
+            clock=sim_clock,
+            sim_truth=truth,
+            max_v_mps=config.robot.max_v_mps,
+            max_w_radps=config.robot.max_w_radps,
         )
-        p2os = P2osBase(cfg, clock=sim_clock)
-        try:
-            p2os.connect()
-        except BaseException:
-            p2os.close()
-            raise
         base = p2os
         if ports.get("laser") == "mobilesim":
             laser = MobileSimLaser(p2os.connection)

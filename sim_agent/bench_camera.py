@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.config import load_config
-from agent.core.types import Detection, DetectionSet, LaserScan, Pose2, RobotId, Role, wrap_angle
+from agent.core.types import Detection, DetectionSet, LaserScan, Pose2, RobotId, wrap_angle
 from agent.estimation.marker_detection import CameraModel, MarkerDetector, detection_to_map
 from agent.maps.grid import OccupancyGrid
 from agent.maps.loader import BUILTIN_MAPS, load_map
@@ -326,30 +326,25 @@ def play_game(seed: int, args: argparse.Namespace, scoring: Scoring) -> GameRun:
         sim["distractors"] = args.distractors
     cfg = load_config(None, sim=sim, game={"map": args.map, "max_time_s": args.max_time})
     game = LockstepGame(cfg, localization=args.localization)
-    world, cams = game.world, game.world.cameras
+    cams = game.world.cameras
     assert cams is not None, "the camera detector is not active"
     outcomes: list[Outcome] = []
 
     def scorer(rid: RobotId, cam: CameraModel) -> Callable[[Frame], None]:
         def on_frame(fr: Frame) -> None:
-            me = world.robots[rid]
-            robots = [
-                RenderedRobot(o.pose, o.radius_m,
-                              marker=MarkerPanel() if o.rid.role is Role.EVADER else None)
-                for o in world.robots.values()
-                if o.rid != rid
-            ]
+            view = cams.view(rid)
+            robots = list(view.others)
             m = cam.mount
-            cam_pose = me.pose.compose(Pose2(m.x_m, m.y_m, m.theta_rad + fr.pan_rad))
+            cam_pose = view.pose.compose(Pose2(m.x_m, m.y_m, m.theta_rad + fr.pan_rad))
             t0 = time.perf_counter()
-            truth = render_frame(world.grid, cam_pose, cam.hfov_rad(fr.zoom), cam.width_px,
-                                 cam.height_px, robots, cams.distractors, None,
+            truth = render_frame(view.grid, cam_pose, cam.hfov_rad(fr.zoom), cam.width_px,
+                                 cam.height_px, robots, view.distractors, None,
                                  camera_height_m=cam.height_m, tilt_rad=fr.tilt_rad)
             render_s = time.perf_counter() - t0
             for i, rob in enumerate(robots):
                 if rob.marker is not None:
-                    outcomes.append(score(cam, me.pose, rob, truth.marker_pixels[i], fr.detections,
-                                          scoring, cams.distractors, fr.zoom,
+                    outcomes.append(score(cam, view.pose, rob, truth.marker_pixels[i], fr.detections,
+                                          scoring, view.distractors, fr.zoom,
                                           (render_s, fr.detect_s, fr.detect_cpu_s)))
         return on_frame
 

@@ -62,12 +62,13 @@ class RenderedCameras:
         # the world decides when a frame is due; the camera must not skip one on rounding
         cfg = SimCameraConfig(frame_period_s=0.5 * frame_period_s)
         self.cameras = {
-            rid: SimCamera(lambda rid=rid: self._view(rid), cfg, seed=int(rng.integers(2**31)))
+            rid: SimCamera(lambda rid=rid: self.view(rid), cfg, seed=int(rng.integers(2**31)))
             for rid in sorted(world.robots)
             if rid.role is Role.PURSUER
         }
 
-    def _view(self, rid: RobotId) -> WorldView:
+    def view(self, rid: RobotId) -> WorldView:
+        """What ``rid``'s camera sees of the world now (the evader carries the marker)."""
         w = self.world
         me = w.robots[rid]
         others = [

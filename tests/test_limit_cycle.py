@@ -62,7 +62,9 @@ def test_unicycle_controller_circles_a_moving_centre_within_limits() -> None:
     assert min(dists) > 0.65 and max(dists) < 0.95
 
 
-@pytest.mark.parametrize(("rel", "sigma"), [((0.3, 0.2), 1), ((1.5, -0.4), -1), ((-0.7, 0.9), 1), ((0.0, 2.5), -1)])
+@pytest.mark.parametrize(
+    ("rel", "sigma"), [((0.3, 0.2), 1), ((1.5, -0.4), -1), ((-0.7, 0.9), 1), ((0.0, 2.5), -1)]
+)
 def test_eq19_turn_rate_matches_finite_differences(rel: tuple[float, float], sigma: int) -> None:
     """Eq. (19): facing along the flow, the commanded turn rate is the rate at which the
     desired heading turns as the robot moves with the flow (and with a moving centre, with

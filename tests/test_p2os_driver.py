@@ -774,3 +774,28 @@ def test_emulator_watchdog_stops_a_silent_client(robot: KinematicPort) -> None:
         assert robot.last_command == (0.0, 0.0)
         assert emu.stats().opened  # SIPs keep coming; only the drives stop
         c.close()
+
+
+def test_sim_agent_drivers_stamp_odometry_on_the_world_clock(emulator: P2osEmulator) -> None:
+    """In `pe-agent --sim --base p2os` the P2OS driver stamps on the world's clock, the clock of
+    the simulated laser's scans: SLAM looks up the odometry at each scan's stamp, and a wall
+    clock stamp (seconds since boot) would pair every scan with the wrong odometry."""
+    from agent.config import load_config
+    from agent.core.types import Odometry
+    from sim_agent.agent_process import SimClock, _drivers
+    from sim_agent.sim_drivers import RobotIO
+
+    clock = SimClock(speed=1.0)
+    clock.frame(100.0)  # the world's time at the agent's first frame
+    io = RobotIO(send_velocity=lambda v, w: None, send_pan=lambda p: None)
+    base, _ = _drivers(load_config(None), {"base": emulator.url}, io, False, clock)
+    try:
+        deadline = time.monotonic() + 5.0
+        readings: list[Odometry] = []
+        while len(readings) < 3 and time.monotonic() < deadline:
+            readings += base.poll()
+            time.sleep(0.05)
+        assert len(readings) >= 3
+        assert all(100.0 <= r.stamp_s < 100.0 + 6.0 for r in readings)
+    finally:
+        base.close()

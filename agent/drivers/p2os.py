@@ -1690,14 +1690,17 @@ class P2osBase:
         ]
 
     @classmethod
-    def open(cls, source: P2osConfig | str, **overrides: Any) -> P2osBase:
-        """Make and connect a base that owns its connection: ``P2osBase.open("socket://...")``."""
+    def open(
+        cls, source: P2osConfig | str, *, clock: Callable[[], float] = time.monotonic, **overrides: Any
+    ) -> P2osBase:
+        """Make and connect a base that owns its connection: ``P2osBase.open("socket://...")``;
+        ``clock`` as for the constructor."""
         cfg = (
             P2osConfig(source, **overrides)
             if isinstance(source, str)
             else replace(source, **overrides)
         )
-        base = cls(cfg)
+        base = cls(cfg, clock=clock)
         try:
             base.connect()
         except BaseException:
