@@ -28,9 +28,9 @@ from agent.config import (
     ConfigError,
     load_config,
 )
-from agent.core.types import RobotId, Role
-from agent.drivers.base import DriverError
 from agent.maps.aria import MapFormatError
+from agent.ports import DriverError
+from agent.types import RobotId, Role
 
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
 
@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = _config_from_args(args)
         if args.sim:
-            from sim_agent import launcher
+            from sim_agent.run import launcher
 
             if args.lockstep:
                 return launcher.run_lockstep(config, args)

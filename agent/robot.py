@@ -38,8 +38,6 @@ from agent.config import (
     with_overrides,
 )
 from agent.core.step import build_context, initial_state
-from agent.core.types import Pose2, RobotId
-from agent.drivers.base import CameraDriver, LaserDriver
 from agent.drivers.p2os import MobileSimLaser, P2osBase, P2osConnection
 from agent.drivers.ptz_camera import (
     AuxControlLine,
@@ -50,8 +48,10 @@ from agent.drivers.ptz_camera import (
 )
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver, Units
 from agent.maps.loader import load_map
+from agent.ports import CameraDriver, LaserDriver
 from agent.runtime import AgentRunner, map_path_for, run_realtime, save_team_map
 from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+from agent.types import Pose2, RobotId
 from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
 
 log = logging.getLogger(__name__)

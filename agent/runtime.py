@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from agent.coordination.messages import Message
 from agent.core.step import AgentState, Inputs, Outputs, step, team_map
-from agent.core.types import RobotId
-from agent.drivers.base import BaseDriver, CameraDriver, LaserDriver
 from agent.estimation.occupancy import to_occupancy_grid
 from agent.maps.ros import save_ros_map
+from agent.ports import BaseDriver, CameraDriver, LaserDriver
+from agent.protocol.messages import Message
+from agent.types import RobotId
 from agent.viz.events import VizItem
 
 log = logging.getLogger(__name__)

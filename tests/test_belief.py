@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from agent.coordination import belief as bel
-from agent.coordination.belief import Frame
-from agent.coordination.navigation import build_planning_grid
+from agent.estimation import belief as bel
+from agent.estimation.belief import Frame
 from agent.maps.loader import load_map
+from agent.navigation.follow import build_planning_grid
 
 GRID = load_map("corridor")
 PLANNER = build_planning_grid(GRID, 0.26, 0.12, 0.2, seeds=[(1.5, 6.5)])

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.core.types import BeamFlag
 from agent.estimation.carmen import CarmenFormatError, CarmenLaser, CarmenOdom, read_carmen
 from agent.estimation.fastslam import compose
 from agent.estimation.slam_eval import (
@@ -19,6 +18,7 @@ from agent.estimation.slam_eval import (
     match_stamps,
     relations_error,
 )
+from agent.types import BeamFlag
 
 LOG = """\
 # a comment line

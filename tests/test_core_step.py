@@ -8,11 +8,11 @@ import math
 import pytest
 
 from agent.config import load_config
-from agent.coordination.messages import EvaderReport, GameOver, RobotState
 from agent.coordination.policies import CAPTURE_AIM
 from agent.core.step import Inputs, build_context, initial_state, step
-from agent.core.types import Detection, DetectionSet, Odometry, Pose2, RobotId, Role
 from agent.maps.loader import load_map
+from agent.protocol.messages import EvaderReport, GameOver, RobotState
+from agent.types import Detection, DetectionSet, Odometry, Pose2, RobotId, Role
 from agent.viz.events import VizGrid
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)

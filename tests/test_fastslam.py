@@ -14,7 +14,6 @@ from numpy.typing import NDArray
 from scipy.stats import multivariate_normal
 from test_scan_lines import raycast
 
-from agent.core.types import Pose2
 from agent.estimation.fastslam import (
     SlamConfig,
     SlamState,
@@ -39,6 +38,7 @@ from agent.estimation.scan_lines import LineSet
 from agent.estimation.slam_eval import ate, relative
 from agent.maps.grid import FREE, OCCUPIED, UNKNOWN
 from agent.maps.ros import load_ros_map, save_ros_map
+from agent.types import Pose2
 
 
 def numeric_jacobian(f: Callable[[NDArray[np.float64]], NDArray[np.float64]],

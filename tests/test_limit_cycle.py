@@ -8,12 +8,12 @@ from pathlib import Path
 import pytest
 
 from agent.config import load_config
-from agent.coordination import limit_cycle as lc
-from agent.coordination.limit_cycle import Mover
 from agent.coordination.policies import Decision
-from agent.core.types import Pose2, RobotId, Role
-from sim_agent.lockstep import LockstepGame
-from sim_agent.world import integrate_unicycle
+from agent.navigation import limit_cycle as lc
+from agent.navigation.limit_cycle import Mover
+from agent.types import Pose2, RobotId, Role
+from sim_agent.run.lockstep import LockstepGame
+from sim_agent.world.simulator import integrate_unicycle
 
 P1, P2, P3 = (RobotId(Role.PURSUER, i) for i in (1, 2, 3))
 

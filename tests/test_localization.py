@@ -7,10 +7,10 @@ import math
 import numpy as np
 
 from agent.config import Config, SimConfig
-from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2, RobotId, Role
 from agent.estimation.localization import localize, mask_robots, odometry_at, start_localizer
 from agent.maps.loader import load_map
-from sim_agent.world import World
+from agent.types import BeamFlag, LaserScan, Odometry, Pose2, RobotId, Role
+from sim_agent.world.simulator import World
 
 P1 = RobotId(Role.PURSUER, 1)
 

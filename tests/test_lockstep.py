@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict
 
 from agent.config import load_config
-from sim_agent.lockstep import LockstepGame
+from sim_agent.run.lockstep import LockstepGame
 
 
 def play(seed: int, max_time: float = 300.0) -> dict[str, object]:

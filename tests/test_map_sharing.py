@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from agent.config import load_config
-from agent.coordination import map_merge
-from agent.coordination import messages as wire
-from agent.coordination.messages import MapUpdate, MessageError
 from agent.core.step import team_map
-from agent.core.types import RobotId, Role
+from agent.estimation import map_merge
 from agent.estimation.occupancy import GridConfig, LogOddsGrid
-from sim_agent.lockstep import LockstepGame
+from agent.protocol import messages as wire
+from agent.protocol.messages import MapUpdate, MessageError
+from agent.types import RobotId, Role
+from sim_agent.run.lockstep import LockstepGame
 
 P1, P2 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2)
 

@@ -13,8 +13,6 @@ import numpy as np
 import pytest
 
 from agent.config import load_config
-from agent.core.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, RobotId, Role
-from agent.drivers.base import CameraDriver
 from agent.estimation.marker_detection import (
     SIDE_NEARER,
     CameraModel,
@@ -29,17 +27,19 @@ from agent.estimation.marker_detection import (
 )
 from agent.maps.grid import OCCUPIED, OccupancyGrid
 from agent.maps.loader import load_map
-from sim_agent import bench_camera
-from sim_agent.camera_render import (
+from agent.ports import CameraDriver
+from agent.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, RobotId, Role
+from sim_agent.benchmarks import camera as bench_camera
+from sim_agent.run.lockstep import LockstepGame
+from sim_agent.world.camera import SimCamera, SimCameraConfig, WorldView
+from sim_agent.world.camera_render import (
     Distractor,
     MarkerPanel,
     RenderedRobot,
     render_frame,
     simulate_scan,
 )
-from sim_agent.camera_sensor import RenderedCameras
-from sim_agent.lockstep import LockstepGame
-from sim_agent.sim_camera import SimCamera, SimCameraConfig, WorldView
+from sim_agent.world.camera_sensor import RenderedCameras
 
 CAM = CameraModel()
 HFOV = CAM.hfov_rad(0.0)

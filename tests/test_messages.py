@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from agent.coordination import messages as wire
-from agent.coordination.messages import EvaderReport, GameOver, MessageError, RobotState
-from agent.core.types import Pose2, RobotId, Role
+from agent.protocol import messages as wire
+from agent.protocol.messages import EvaderReport, GameOver, MessageError, RobotState
+from agent.types import Pose2, RobotId, Role
 
 P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)
 SAMPLES = [

@@ -25,14 +25,6 @@ import numpy as np
 import pytest
 import serial
 
-from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2, wrap_angle
-from agent.drivers.base import (
-    BaseDriver,
-    DeviceNotFound,
-    LaserDriver,
-    PermissionDeniedOnPort,
-    ProtocolError,
-)
 from agent.drivers.p2os import (
     Cmd,
     MobileSimLaser,
@@ -46,7 +38,15 @@ from agent.drivers.p2os import (
     decode_sip,
     encode_sync2,
 )
-from sim_agent.p2os_emulator import P2osEmulator
+from agent.ports import (
+    BaseDriver,
+    DeviceNotFound,
+    LaserDriver,
+    PermissionDeniedOnPort,
+    ProtocolError,
+)
+from agent.types import BeamFlag, LaserScan, Odometry, Pose2, wrap_angle
+from sim_agent.emulators.p2os import P2osEmulator
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -781,9 +781,8 @@ def test_sim_agent_drivers_stamp_odometry_on_the_world_clock(emulator: P2osEmula
     the simulated laser's scans: SLAM looks up the odometry at each scan's stamp, and a wall
     clock stamp (seconds since boot) would pair every scan with the wrong odometry."""
     from agent.config import load_config
-    from agent.core.types import Odometry
-    from sim_agent.agent_process import SimClock, _drivers
-    from sim_agent.sim_drivers import RobotIO
+    from sim_agent.drivers.simulated import RobotIO
+    from sim_agent.run.agent_process import SimClock, _drivers
 
     clock = SimClock(speed=1.0)
     clock.frame(100.0)  # the world's time at the agent's first frame

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from agent.config import GameConfig, load_config
-from agent.coordination import belief as bel
 from agent.coordination import evasion, intercept, policies, search
-from agent.coordination.messages import RobotState
-from agent.coordination.navigation import build_planning_grid
 from agent.coordination.policies import CAPTURE_AIM
 from agent.core.step import Inputs, build_context, initial_state, step
-from agent.core.types import Odometry, Pose2, RobotId, Role
+from agent.estimation import belief as bel
 from agent.maps.grid import OCCUPIED, OccupancyGrid
+from agent.navigation.follow import build_planning_grid
+from agent.protocol.messages import RobotState
+from agent.types import Odometry, Pose2, RobotId, Role
 
 P1, P2, P3 = (RobotId(Role.PURSUER, i) for i in (1, 2, 3))
 E0 = RobotId(Role.EVADER, 0)

@@ -13,9 +13,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from agent.core.types import Detection, DetectionSet, Pose2
 from agent.drivers import ptz_camera as ptz
-from agent.drivers.base import CameraDriver, DeviceNotFound
+from agent.ports import CameraDriver, DeviceNotFound
+from agent.types import Detection, DetectionSet, Pose2
 
 # --- the public vectors ------------------------------------------------------------------------
 
@@ -406,7 +406,7 @@ class RenderedFrames:
 
 def test_driver_detects_in_rendered_frames_and_tracks() -> None:
     from agent.maps.loader import load_map
-    from sim_agent.camera_render import MarkerPanel, RenderedRobot, render_view
+    from sim_agent.world.camera_render import MarkerPanel, RenderedRobot, render_view
 
     grid = load_map("corridor")
     cam = Pose2(1.5, 7.0, 0.0)
@@ -436,7 +436,7 @@ def test_driver_detects_in_rendered_frames_and_tracks() -> None:
 
 
 def test_open_needs_a_control_line_and_a_camera() -> None:
-    from agent.drivers.base import DriverError
+    from agent.ports import DriverError
 
     with pytest.raises(DriverError, match="serial_url"):
         ptz.PtzCameraDriver.open(ptz.PtzCameraConfig(video="/dev/video-none-here"))

@@ -23,7 +23,6 @@ from agent.config import (
     LaserConfig,
     load_config,
 )
-from agent.core.types import LaserScan, Pose2
 from agent.drivers import sick_lms
 from agent.drivers.ptz_camera import PtzCameraConfig, PtzModelName, SerialControlLine
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver, Units, Variant
@@ -34,6 +33,7 @@ from agent.robot import (
     sick_lms_config,
     with_driver_flags,
 )
+from agent.types import LaserScan, Pose2
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -274,7 +274,7 @@ def test_config_choices_match_what_the_drivers_accept() -> None:
 def test_sick_lms_opened_from_the_config_streams_scans_with_the_configured_mount(tmp_path: Path) -> None:
     """[laser] from a file, port from the command line: the driver sets the variant and units
     on the (emulated) LMS and its scans carry the mount pose of the file."""
-    from sim_agent.sick_emulator import SickLmsEmulator
+    from sim_agent.emulators.sick_lms import SickLmsEmulator
 
     text = LASER.replace("baud = 500000", "baud = 38400").replace("fov_deg = 100", "fov_deg = 180")
     text = text.replace("resolution_deg = 0.25", "resolution_deg = 1.0")

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from agent.config import load_config
-from agent.core.types import RobotId, Role
 from agent.maps.loader import load_map
-from sim_agent.p2os_emulator import P2osEmulator
-from sim_agent.world import World
-from sim_agent.world_port import WorldRobotPort
+from agent.types import RobotId, Role
+from sim_agent.emulators.p2os import P2osEmulator
+from sim_agent.world.port import WorldRobotPort
+from sim_agent.world.simulator import World
 
 P1 = RobotId(Role.PURSUER, 1)
 

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from agent.core.types import BeamFlag, LaserScan, Pose2
 from agent.estimation.scan_lines import (
     LineConfig,
     MatchConfig,
@@ -18,6 +17,7 @@ from agent.estimation.scan_lines import (
     scan_points,
     scan_reference,
 )
+from agent.types import BeamFlag, LaserScan, Pose2
 
 ROOM = np.array([  # x1 y1 x2 y2, metres: an 8 x 6 m room and a slanted board
     [-3, -2, 5, -2], [5, -2, 5, 4], [5, 4, -3, 4], [-3, 4, -3, -2], [1.0, 1.0, 2.0, 1.5],

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from agent.config import RobotConfig, SimConfig
-from agent.core.types import Pose2, RobotId, Role
 from agent.maps.grid import OCCUPIED
-from sim_agent.world import World
+from agent.types import Pose2, RobotId, Role
+from sim_agent.world.simulator import World
 from tests.test_world_physics import box_room
 
 P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)

@@ -13,7 +13,6 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from agent.drivers.base import ProtocolError
 from agent.drivers.sick_lms import (
     ACK,
     MAX_LEN,
@@ -37,6 +36,7 @@ from agent.drivers.sick_lms import (
     encode_status_data,
     patch_config_block,
 )
+from agent.ports import ProtocolError
 
 
 def sick_vectors(shared_dir: Path) -> list[dict[str, Any]]:

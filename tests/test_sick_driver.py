@@ -17,14 +17,6 @@ import numpy as np
 import pytest
 import serial
 
-from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2
-from agent.drivers.base import (
-    DeviceNotFound,
-    DriverError,
-    LaserDriver,
-    PermissionDeniedOnPort,
-    ProtocolError,
-)
 from agent.drivers.sick_lms import (
     ACK,
     NAK,
@@ -42,7 +34,15 @@ from agent.drivers.sick_lms import (
     open_port,
     wire_time_s,
 )
-from sim_agent.sick_emulator import SickLmsEmulator, scan_period_s
+from agent.ports import (
+    DeviceNotFound,
+    DriverError,
+    LaserDriver,
+    PermissionDeniedOnPort,
+    ProtocolError,
+)
+from agent.types import BeamFlag, LaserScan, Odometry, Pose2
+from sim_agent.emulators.sick_lms import SickLmsEmulator, scan_period_s
 
 pytestmark = pytest.mark.timeout(30)
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from agent.config import RobotConfig, SimConfig
-from agent.core.types import Pose2, RobotId, Role
 from agent.maps.grid import FREE, OCCUPIED, OccupancyGrid
-from sim_agent.world import DT_S, World, integrate_unicycle
+from agent.types import Pose2, RobotId, Role
+from sim_agent.world.simulator import DT_S, World, integrate_unicycle
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)
 

@@ -3,7 +3,7 @@ cells (0.4 m, linked like the planning graph), path lengths by Dijkstra over the
 
 * ``limit-cycle`` (the paper, section III.C and IV): once the nearest pursuer is within the
   danger distance the evader flees, going round the pursuers on limit cycles of radius
-  r > r_s (the navigation layer, :mod:`agent.coordination.limit_cycle`), toward
+  r > r_s (the navigation layer, :mod:`agent.navigation.limit_cycle`), toward
   :func:`flee_target`; otherwise it walks (at 0.6 of its speed, re-planning every 3 s) to the
   same target, "the free space farthest from the pursuers". Ours (`algorithms.md` 2.5): the
   target is the cell farthest from the pursuers among those the evader reaches first (path
@@ -26,8 +26,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.coordination import belief as bel
-from agent.coordination.belief import BeliefGrid
+from agent.estimation import belief as bel
+from agent.estimation.belief import BeliefGrid
 
 Point = tuple[float, float]
 FLEE_MARGIN_M = 1.0

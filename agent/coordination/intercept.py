@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.coordination.belief import BeliefGrid
+from agent.estimation.belief import BeliefGrid
 
 Point = tuple[float, float]
 

@@ -62,12 +62,12 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import dijkstra
 
 from agent.config import GameConfig
-from agent.coordination import belief as bel
 from agent.coordination import intercept
-from agent.coordination.belief import BeliefGrid
 from agent.coordination.pursuit import capture_point, circle_slots
 from agent.coordination.search import search_modes
-from agent.core.types import RobotId
+from agent.estimation import belief as bel
+from agent.estimation.belief import BeliefGrid
+from agent.types import RobotId
 
 Point = tuple[float, float]
 

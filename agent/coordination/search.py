@@ -18,8 +18,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.coordination import belief as bel
-from agent.coordination.belief import BeliefGrid
+from agent.estimation import belief as bel
+from agent.estimation.belief import BeliefGrid
 
 SCORE_RADIUS_M = 1.2
 MODE_SEPARATION_M = 4.0

@@ -29,12 +29,16 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from agent.config import Config
-from agent.coordination import belief as bel
-from agent.coordination import evasion, limit_cycle, map_merge, policies
-from agent.coordination.belief import Belief, BeliefGrid, Frame
-from agent.coordination.limit_cycle import Avoidance, Mover
-from agent.coordination.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
-from agent.coordination.navigation import (
+from agent.coordination import evasion, policies
+from agent.coordination.policies import Decision
+from agent.estimation import belief as bel
+from agent.estimation import map_merge
+from agent.estimation.belief import Belief, BeliefGrid, Frame
+from agent.estimation.localization import SlamLocalizer, localize, mask_robots, start_localizer
+from agent.estimation.occupancy import LogOddsGrid, occupied_255
+from agent.maps.grid import OccupancyGrid
+from agent.navigation import limit_cycle, safety
+from agent.navigation.follow import (
     FollowerConfig,
     PlanningGrid,
     Point,
@@ -42,9 +46,9 @@ from agent.coordination.navigation import (
     carrot_index,
     drive_to,
 )
-from agent.coordination.policies import Decision
-from agent.core import safety
-from agent.core.types import (
+from agent.navigation.limit_cycle import Avoidance, Mover
+from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
+from agent.types import (
     DetectionSet,
     LaserScan,
     Odometry,
@@ -53,9 +57,6 @@ from agent.core.types import (
     Role,
     wrap_angle,
 )
-from agent.estimation.localization import SlamLocalizer, localize, mask_robots, start_localizer
-from agent.estimation.occupancy import LogOddsGrid, occupied_255
-from agent.maps.grid import OccupancyGrid
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
 
 PEER_STALE_S = 3.0  # a peer not heard from for this long is left out of decisions

@@ -3,7 +3,7 @@
 The codec half (framing, checksum, command arguments, SIP/CONFIG/SERAUX decoding, and the
 robot-side encoders the emulator uses, including MobileSim's laser and SIMSTAT packets) is made
 of pure functions over ``bytes``. The driver half opens any pyserial URL: a serial device
-(the robot), ``socket://host:8101`` (MobileSim / AMRISim or ``sim_agent.p2os_emulator``) or
+(the robot), ``socket://host:8101`` (MobileSim / AMRISim or ``sim_agent.emulators.p2os``) or
 ``loop://``.
 
 Wire facts follow the ActivMedia P2OS manual, ARIA and MobileSim as written up in the project's
@@ -36,8 +36,8 @@ from typing import Any, Protocol
 import numpy as np
 import serial
 
-from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2, readonly, wrap_angle
-from agent.drivers.base import DeviceNotFound, DriverError, PermissionDeniedOnPort, ProtocolError
+from agent.ports import DeviceNotFound, DriverError, PermissionDeniedOnPort, ProtocolError
+from agent.types import BeamFlag, LaserScan, Odometry, Pose2, readonly, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -1645,7 +1645,7 @@ def _clamp(value: float, limit: float) -> float:
 
 
 class P2osBase:
-    """The :class:`~agent.drivers.base.BaseDriver` of a P2OS robot (or MobileSim).
+    """The :class:`~agent.ports.BaseDriver` of a P2OS robot (or MobileSim).
 
     ``command_velocity`` clamps to the configured limits and sends VEL + RVEL (or VEL2) at
     once, coalescing bursts; unchanged commands are refreshed by the reader thread while the
@@ -1871,7 +1871,7 @@ P2DX_LASER_MOUNT = Pose2(0.017, 0.008, 0.0)
 
 
 class MobileSimLaser:
-    """The :class:`~agent.drivers.base.LaserDriver` of MobileSim's simulated SICK laser.
+    """The :class:`~agent.ports.LaserDriver` of MobileSim's simulated SICK laser.
 
     Shares a :class:`P2osConnection` with the base. Each session sets the field of view and
     resolution (SIM_LRF_SET_FOV_START/END, SIM_LRF_SET_RES) and enables the stream

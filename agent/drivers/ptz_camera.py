@@ -10,7 +10,7 @@ Layers, each usable alone:
     the camera reports, or predicts it from slew rates when the line is unidirectional;
   * pure aiming functions (:func:`aim_pan`) that keep the evader centred or sweep when searching;
   * :class:`FrameSource` (OpenCV ``VideoCapture``) and :class:`PtzCameraDriver`, the
-    :class:`~agent.drivers.base.CameraDriver` for a real robot.
+    :class:`~agent.ports.CameraDriver` for a real robot.
 
 Sign convention: the agent uses pan CCW-positive (to the robot's left) and tilt up-positive, in
 radians; both cameras turn to their right for positive pan. The sign flip happens only in
@@ -33,9 +33,9 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.core.types import DetectionSet, LaserScan, wrap_angle
-from agent.drivers.base import DeviceNotFound, DriverError, PermissionDeniedOnPort
 from agent.estimation.marker_detection import CameraModel, MarkerConfig, MarkerDetector
+from agent.ports import DeviceNotFound, DriverError, PermissionDeniedOnPort
+from agent.types import DetectionSet, LaserScan, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -1352,7 +1352,7 @@ def make_unit(model: PtzModelName, inverted: bool = False) -> PtzUnit:
 
 
 class PtzCameraDriver:
-    """A real PTZ camera as a :class:`~agent.drivers.base.CameraDriver`.
+    """A real PTZ camera as a :class:`~agent.ports.CameraDriver`.
 
     A worker thread grabs frames, attaches the pan the camera had at that moment, runs the marker
     detector (with laser range when ``scan_source`` gives a scan) and services the control line.

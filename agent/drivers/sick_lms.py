@@ -1,7 +1,7 @@
 """SICK LMS 200/291 laser scanner: telegram codec and serial driver (RS-232 / RS-422).
 
 The codec half is pure (no I/O) and serves both sides of the line: the driver decodes
-sensor replies and the emulator (``sim_agent.sick_emulator``) encodes them. Telegram layout,
+sensor replies and the emulator (``sim_agent.emulators.sick_lms``) encodes them. Telegram layout,
 CRC and command codes follow the SICK LMS 2xx telegram listing as implemented by sicktoolbox,
 ARIA and Player (see ``shared/protocols/sick_lms2xx.md``):
 
@@ -12,7 +12,7 @@ data/status byte. Sensor replies carry address ``0x80 + LMS address`` and end in
 
 The driver half (:class:`SickLmsDriver`) owns the port in a reader thread: it finds the
 sensor's baud rate, configures variant and units, raises the baud rate, streams 0xB0
-telegrams into a bounded queue of :class:`~agent.core.types.LaserScan` and recovers by itself
+telegrams into a bounded queue of :class:`~agent.types.LaserScan` and recovers by itself
 from a lost link, a power cycle or a sensor that stops talking.
 """
 
@@ -36,13 +36,13 @@ import numpy as np
 import serial
 from numpy.typing import ArrayLike, NDArray
 
-from agent.core.types import BeamFlag, LaserScan, Pose2
-from agent.drivers.base import (
+from agent.ports import (
     DeviceNotFound,
     DriverError,
     PermissionDeniedOnPort,
     ProtocolError,
 )
+from agent.types import BeamFlag, LaserScan, Pose2
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.core.types import BeamFlag, LaserScan, Pose2, readonly
+from agent.types import BeamFlag, LaserScan, Pose2, readonly
 
 NO_RETURN_M = 80.0  # below the 81.83 / 81.91 m no-return values of the Freiburg logs
 

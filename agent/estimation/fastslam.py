@@ -34,7 +34,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.core.types import LaserScan, Pose2
 from agent.estimation.scan_lines import (
     LineConfig,
     LineSet,
@@ -46,6 +45,7 @@ from agent.estimation.scan_lines import (
     scan_points,
     scan_reference,
 )
+from agent.types import LaserScan, Pose2
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -54,7 +54,7 @@ _LOG_2PI = math.log(2.0 * math.pi)
 class SlamConfig:
     """Filter parameters (m, rad). Odometry noise is a standard deviation per update step
     that grows with the distance and rotation of that step, as for a Pioneer's encoders.
-    The line-noise floors and gates were tuned on the Intel log (``sim_agent.bench_slam``)."""
+    The line-noise floors and gates were tuned on the Intel log (``sim_agent.benchmarks.slam``)."""
 
     n_particles: int = 30
     lines: LineConfig = field(default_factory=LineConfig)

@@ -22,9 +22,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.core.types import BeamFlag, LaserScan, Odometry, Pose2
 from agent.estimation.fastslam import SlamConfig, SlamState, init_slam, mean_pose, slam_update
 from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid, integrate_scan
+from agent.types import BeamFlag, LaserScan, Odometry, Pose2
 
 
 @dataclass(frozen=True, slots=True)

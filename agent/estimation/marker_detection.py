@@ -17,7 +17,7 @@ larger σ (:func:`range_evidence`). Only the image and the robot's own scan are 
 Geometry is the pinhole model: a pixel column ``u`` (pixel centres at integer ``u``) looks
 along ``bearing = pan − atan((u − cx)/f)`` with ``cx = (width − 1)/2`` and ``f`` the focal
 length in pixels, from the horizontal field of view at zoom 0 and the optical zoom ratio.
-Bearings are CCW-positive in the robot frame; :class:`~agent.core.types.Detection` values are
+Bearings are CCW-positive in the robot frame; :class:`~agent.types.Detection` values are
 expressed from the robot origin (the camera mount offset is removed once the range is known).
 """
 
@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.core.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, wrap_angle
+from agent.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, wrap_angle
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,8 +17,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.core.types import BeamFlag, LaserScan, Pose2
 from agent.maps.grid import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from agent.types import BeamFlag, LaserScan, Pose2
 
 _SUBPIXEL_BITS = 4  # cv2.fillPoly fixed-point precision: 1/16 cell
 

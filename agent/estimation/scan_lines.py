@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from agent.core.types import BeamFlag, LaserScan
+from agent.types import BeamFlag, LaserScan
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.core.types import Pose2
 from agent.maps.grid import FREE, OCCUPIED, NamedPose, OccupancyGrid, rasterize_segments
+from agent.types import Pose2
 
 
 class MapFormatError(ValueError):

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.core.types import Pose2
+from agent.types import Pose2
 
 UNKNOWN = -1
 FREE = 0

@@ -1,6 +1,6 @@
 """The team bus over Eclipse Zenoh: one session per process, msgpack messages, liveliness.
 
-Key space (see :mod:`agent.coordination.keys`): every robot publishes its state and evader
+Key space (see :mod:`agent.protocol.keys`): every robot publishes its state and evader
 reports under its own key and subscribes to everyone's; game-wide events go to
 ``pe/<game>/events``. Each robot holds a liveliness token ``pe/<game>/alive/<role>/<id>``;
 when a token disappears (process died, link lost for longer than the lease) the others get a
@@ -19,11 +19,11 @@ from typing import Any
 
 import zenoh
 
-from agent.coordination import keys
-from agent.coordination import messages as wire
-from agent.coordination.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
-from agent.core.types import RobotId
+from agent.protocol import keys
+from agent.protocol import messages as wire
+from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
 from agent.runtime import Inbox
+from agent.types import RobotId
 
 log = logging.getLogger(__name__)
 

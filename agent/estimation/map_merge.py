@@ -1,0 +1,57 @@
+"""Team map from the pursuers' SLAM maps, in the team frame of known start poses.
+
+Each robot's SLAM frame starts at its configured start pose in the team frame, so its map is
+already in the team frame (DESIGN's known-start-pose mode) and merging is a per-cell sum of
+log-odds: the robots' scans are independent evidence about each cell. Every mapper's grid
+lies on the same lattice (origins on multiples of the resolution,
+:func:`agent.estimation.localization.start_localizer`), so no cell is resampled.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from agent.estimation.occupancy import GridConfig, LogOddsGrid
+from agent.protocol.messages import MAP_LOGODDS_SCALE, MapUpdate
+from agent.types import RobotId
+
+
+def to_update(grid: LogOddsGrid, sender: RobotId, stamp_s: float) -> MapUpdate:
+    """The message carrying ``grid`` (log-odds quantised to 1/16)."""
+    q = np.clip(np.round(grid.logodds * MAP_LOGODDS_SCALE), -127, 127).astype(np.int8)
+    return MapUpdate(sender, stamp_s, grid.resolution_m, grid.origin_x_m, grid.origin_y_m, q)
+
+
+def from_update(m: MapUpdate) -> LogOddsGrid:
+    """The log-odds grid a map message carries."""
+    data = m.logodds.astype(np.float32) / np.float32(MAP_LOGODDS_SCALE)
+    data.flags.writeable = False
+    return LogOddsGrid(data, m.resolution_m, m.origin_x_m, m.origin_y_m)
+
+
+def merge(grids: Sequence[LogOddsGrid], config: GridConfig | None = None) -> LogOddsGrid:
+    """One grid covering all of ``grids``: log-odds summed per cell and clamped to the
+    mapper's limits. All grids must share the resolution; origins are snapped to the first
+    grid's lattice (exact when the mappers align their grids, as ours do)."""
+    if not grids:
+        raise ValueError("merge needs at least one grid")
+    cfg = config or GridConfig()
+    res = grids[0].resolution_m
+    if any(not math.isclose(g.resolution_m, res, rel_tol=1e-9) for g in grids):
+        raise ValueError("maps to merge must share one resolution")
+    x0, y0 = grids[0].origin_x_m, grids[0].origin_y_m
+    offsets = [(round((g.origin_x_m - x0) / res), round((g.origin_y_m - y0) / res)) for g in grids]
+    left = min(c for c, _ in offsets)
+    down = min(r for _, r in offsets)
+    right = max(c + g.logodds.shape[1] for (c, _), g in zip(offsets, grids, strict=True))
+    up = max(r + g.logodds.shape[0] for (_, r), g in zip(offsets, grids, strict=True))
+    out = np.zeros((up - down, right - left), dtype=np.float32)
+    for (c, r), g in zip(offsets, grids, strict=True):
+        h, w = g.logodds.shape
+        out[r - down : r - down + h, c - left : c - left + w] += g.logodds
+    np.clip(out, cfg.l_min, cfg.l_max, out=out)
+    out.flags.writeable = False
+    return LogOddsGrid(out, res, x0 + left * res, y0 + down * res)

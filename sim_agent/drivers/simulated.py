@@ -1,0 +1,96 @@
+"""Simulated drivers behind the real driver interfaces.
+
+A :class:`RobotIO` holds one robot's pending sensor readings (bounded queues) and where its
+commands go; the world (in lock-step) or the Zenoh link to the world process (multi-process
+simulation) fills it. :class:`SimBase`, :class:`SimLaser` and :class:`SimCamera` are thin
+views implementing ``BaseDriver``, ``LaserDriver`` and ``CameraDriver``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from agent.types import DetectionSet, LaserScan, Odometry
+
+QUEUE_LEN = 32
+
+
+@dataclass(slots=True)
+class RobotIO:
+    """Pending readings for one simulated robot, and the sinks for its commands."""
+
+    send_velocity: Callable[[float, float], None]
+    send_pan: Callable[[float], None]
+    odometry: deque[Odometry] = field(default_factory=lambda: deque(maxlen=QUEUE_LEN))
+    scans: deque[LaserScan] = field(default_factory=lambda: deque(maxlen=QUEUE_LEN))
+    detections: deque[DetectionSet] = field(default_factory=lambda: deque(maxlen=QUEUE_LEN))
+    fault: str | None = None
+
+
+def _drain(q: deque) -> list:  # type: ignore[type-arg]
+    out = []
+    while q:
+        out.append(q.popleft())
+    return out
+
+
+class SimBase:
+    """``BaseDriver`` on a simulated robot."""
+
+    def __init__(self, io: RobotIO) -> None:
+        self.io = io
+
+    @property
+    def fault(self) -> str | None:
+        return self.io.fault
+
+    def command_velocity(self, v_mps: float, w_radps: float) -> None:
+        self.io.send_velocity(v_mps, w_radps)
+
+    def stop(self) -> None:
+        self.io.send_velocity(0.0, 0.0)
+
+    def poll(self) -> list[Odometry]:
+        return _drain(self.io.odometry)
+
+    def close(self) -> None:
+        self.stop()
+
+
+class SimLaser:
+    """``LaserDriver`` on a simulated robot."""
+
+    def __init__(self, io: RobotIO) -> None:
+        self.io = io
+
+    @property
+    def fault(self) -> str | None:
+        return None
+
+    def poll(self) -> list[LaserScan]:
+        return _drain(self.io.scans)
+
+    def close(self) -> None:
+        return None
+
+
+class SimCamera:
+    """``CameraDriver`` on a simulated robot (the world's detector model)."""
+
+    def __init__(self, io: RobotIO) -> None:
+        self.io = io
+
+    @property
+    def fault(self) -> str | None:
+        return None
+
+    def point(self, pan_rad: float, tilt_rad: float, zoom: float) -> None:
+        self.io.send_pan(pan_rad)
+
+    def poll(self) -> list[DetectionSet]:
+        return _drain(self.io.detections)
+
+    def close(self) -> None:
+        return None

@@ -1,0 +1,164 @@
+"""One agent with simulated drivers, attached over Zenoh to a running world process.
+
+``pe-agent --sim --role pursuer --id 1``: the same core, runner and Zenoh bus as on a robot;
+only the drivers differ. The world's sensor frames are the clock: the runner ticks once per
+frame at the frame's simulated time, so a slow host slows the game instead of breaking it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from agent.config import Config
+from agent.core.step import build_context, initial_state
+from agent.drivers.p2os import MobileSimLaser, P2osBase
+from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
+from agent.maps.loader import load_map
+from agent.ports import BaseDriver, LaserDriver
+from agent.protocol import keys
+from agent.runtime import AgentRunner, Visualizer, save_team_map
+from agent.transport.zenoh_bus import ZenohBus
+from agent.types import RobotId, Role
+from sim_agent.drivers.sensor_frames import FrameError, SensorFrame, decode_frame, encode_command
+from sim_agent.drivers.simulated import RobotIO, SimBase, SimCamera, SimLaser
+
+log = logging.getLogger(__name__)
+
+FRAME_QUEUE = 64
+FIRST_FRAME_TIMEOUT_S = 120.0
+FRAME_GAP_TIMEOUT_S = 10.0
+TICKS_AFTER_GAME_OVER = 1
+
+
+def run_sim_agent(
+    config: Config,
+    me: RobotId,
+    session: zenoh.Session,
+    stop: threading.Event,
+    localization: str = "truth",
+    viz: Visualizer | None = None,
+    save_map: Path | None = None,
+) -> int:
+    """Run until the game is over (0), the world goes silent (1) or ``stop`` is set (0);
+    then write the SLAM team map to ``save_map``, if given."""
+    game = config.game.game_id
+    frames: queue.Queue[SensorFrame] = queue.Queue(maxsize=FRAME_QUEUE)
+    bad = 0
+
+    def on_frame(sample: zenoh.Sample) -> None:
+        nonlocal bad
+        try:
+            f = decode_frame(sample.payload.to_bytes())
+        except FrameError:
+            bad += 1
+            return
+        try:
+            frames.put_nowait(f)
+        except queue.Full:  # the runner fell behind: drop the oldest, keep the newest
+            with contextlib.suppress(queue.Empty):
+                frames.get_nowait()
+            frames.put_nowait(f)
+
+    cmd_pub = session.declare_publisher(keys.sim_topic(game, me, "cmd"), express=True)
+    sub = session.declare_subscriber(keys.sim_topic(game, me, "sensors"), on_frame)
+    io = RobotIO(
+        send_velocity=lambda v, w: cmd_pub.put(encode_command(v, w)),
+        send_pan=lambda p: cmd_pub.put(encode_command(pan_rad=p)),
+    )
+    bus = ZenohBus(session, game, me)
+    grid = load_map(config.game.map, config.sim.map_resolution_m)
+    runner: AgentRunner | None = None
+    clock = SimClock(config.sim.speed)
+    after = 0
+    last_frame = time.monotonic()
+    try:
+        while not stop.is_set():
+            try:
+                f = frames.get(timeout=0.5)
+            except queue.Empty:
+                patience = FRAME_GAP_TIMEOUT_S if runner else FIRST_FRAME_TIMEOUT_S
+                if time.monotonic() - last_frame > patience:
+                    log.error("%s: no sensor frames from the world for %.0f s; giving up", me, patience)
+                    return 1
+                continue
+            last_frame = time.monotonic()
+            clock.frame(f.time_s)
+            if runner is None:
+                ctx = build_context(me, config, grid, f.start, localization, config.sim.seed)
+                camera = SimCamera(io) if me.role is Role.PURSUER else None
+                base, laser = _drivers(config, f.ports, io, localization == "truth", clock)
+                runner = AgentRunner(initial_state(ctx), base, laser, camera, bus, viz)
+                log.info(
+                    "%s: first frame at t=%.1f s, playing (%s, %s)",
+                    me,
+                    f.time_s,
+                    type(base).__name__,
+                    type(laser).__name__,
+                )
+            io.odometry.append(f.odometry)
+            if f.scan is not None:
+                io.scans.append(f.scan)
+            if f.detections is not None:
+                io.detections.append(f.detections)
+            runner.tick(f.time_s)
+            if runner.state.game_over is not None:
+                after += 1
+                if after >= TICKS_AFTER_GAME_OVER:
+                    return 0
+        return 0
+    finally:
+        if runner is not None:
+            log.info("%s: %d ticks, bus invalid=%d", me, len(runner.step_times_s), bus.invalid)
+            runner.close()
+            if save_map is not None:
+                save_team_map(runner.state, save_map)
+        else:
+            bus.close()
+        sub.undeclare()
+
+
+class SimClock:
+    """Simulated time now (s), from the last sensor frame's world time and the wall time
+    since, at the game's speed: the clock of drivers that stamp data themselves."""
+
+    def __init__(self, speed: float) -> None:
+        self.speed = speed
+        self._sim_s = 0.0
+        self._wall_s = time.monotonic()
+
+    def frame(self, sim_s: float) -> None:
+        self._sim_s, self._wall_s = sim_s, time.monotonic()
+
+    def __call__(self) -> float:
+        return self._sim_s + (time.monotonic() - self._wall_s) * self.speed
+
+
+def _drivers(
+    config: Config, ports: dict[str, str], io: RobotIO, truth: bool, sim_clock: SimClock
+) -> tuple[BaseDriver, LaserDriver]:
+    """The simulated drivers, or the real P2OS / SICK drivers on the world's emulators."""
+    base: BaseDriver = SimBase(io)
+    laser: LaserDriver = SimLaser(io)
+    # every driver stamps on the world's clock, as the simulated ones do: SLAM looks up the
+    # odometry at each scan's stamp, so scans and odometry must share one clock
+    if "base" in ports:
+        p2os = P2osBase.open(
+            ports["base"],
+            clock=sim_clock,
+            sim_truth=truth,
+            max_v_mps=config.robot.max_v_mps,
+            max_w_radps=config.robot.max_w_radps,
+        )
+        base = p2os
+        if ports.get("laser") == "mobilesim":
+            laser = MobileSimLaser(p2os.connection)
+    if ports.get("laser", "").startswith("socket://"):
+        laser = SickLmsDriver(SickLmsConfig(port=ports["laser"], resolution_deg=1.0), clock=sim_clock)
+    return base, laser

@@ -1,0 +1,119 @@
+"""Lock-step games: world and agents in one process, stepped together, no Zenoh.
+
+Each cycle: the world advances 100 ms, sensors are handed to each robot's simulated drivers,
+every agent runs one tick (in id order), and the messages they published are delivered for
+the next cycle. Nothing reads a clock, so the same seed gives the same game bit for bit,
+as fast as the CPU allows.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.config import Config
+from agent.core.step import build_context, initial_state
+from agent.maps.grid import OccupancyGrid
+from agent.maps.loader import load_map
+from agent.runtime import AgentRunner, Visualizer
+from agent.types import Pose2, RobotId, Role
+from sim_agent.drivers.memory_bus import MemoryHub
+from sim_agent.drivers.simulated import RobotIO, SimBase, SimCamera, SimLaser
+from sim_agent.world import scenario
+from sim_agent.world.referee import GameResult, Referee
+from sim_agent.world.simulator import World
+
+
+@dataclass(frozen=True, slots=True)
+class Progress:
+    """What a progress callback sees every simulated second."""
+
+    sim_time_s: float
+    phases: dict[RobotId, str]
+    distances_m: dict[RobotId, float]
+
+
+def setup_world(config: Config, grid: OccupancyGrid) -> tuple[World, dict[RobotId, Pose2]]:
+    """The world of a game: robots at their seeded start poses."""
+    rng = np.random.default_rng(config.sim.seed)
+    robots = scenario.team(config.sim.pursuers)
+    starts = scenario.start_poses(grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m)
+    world = World(grid, [(r, starts[r]) for r in robots], config.sim, config.robot, rng)
+    return world, starts
+
+
+class LockstepGame:
+    """A whole game in one process; ``run()`` plays it to the end."""
+
+    def __init__(
+        self,
+        config: Config,
+        localization: str = "truth",
+        viz: Visualizer | None = None,
+        world_viz: Callable[[World], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.grid = load_map(config.game.map, config.sim.map_resolution_m)
+        self.world, starts = setup_world(config, self.grid)
+        self.hub = MemoryHub(config.game.game_id)
+        self.referee = Referee(config, self.world, config.game.map)
+        self.world_viz = world_viz
+        self.ios: dict[RobotId, RobotIO] = {}
+        self.runners: dict[RobotId, AgentRunner] = {}
+        seeds = [(p.x_m, p.y_m) for r, p in starts.items() if r.role is Role.PURSUER]
+        for rid in sorted(self.world.robots):
+            io = RobotIO(
+                send_velocity=lambda v, w, rid=rid: self.world.command(rid, v, w),
+                send_pan=lambda p, rid=rid: self.world.set_camera_pan(rid, p),
+            )
+            ctx = build_context(
+                rid, config, self.grid, starts[rid], localization, config.sim.seed, seeds=seeds
+            )
+            camera = SimCamera(io) if rid.role is Role.PURSUER else None
+            self.ios[rid] = io
+            self.runners[rid] = AgentRunner(
+                initial_state(ctx), SimBase(io), SimLaser(io), camera, self.hub.endpoint(rid), viz
+            )
+
+    def kill(self, rid: RobotId) -> None:
+        """Remove a robot's agent mid-game (its process died)."""
+        self.runners.pop(rid)
+        self.hub.remove(rid)
+        self.world.deactivate(rid)
+
+    def cycle(self) -> None:
+        w = self.world
+        w.step()
+        laser, camera = w.laser_due(), w.camera_due()
+        for rid, io in self.ios.items():
+            if rid not in self.runners:
+                continue
+            io.odometry.append(w.odometry(rid))
+            if laser:
+                io.scans.append(w.scan(rid))
+            if camera and rid.role is Role.PURSUER:
+                ds = w.detections(rid)
+                if ds is not None:
+                    io.detections.append(ds)
+        timeout = self.referee.check_time()
+        if timeout is not None:
+            self.hub.post(timeout.sender, timeout)
+        for rid in sorted(self.runners):
+            self.runners[rid].tick(w.time_s)
+        self.referee.observe(self.hub.flush())
+        if self.world_viz is not None:
+            self.world_viz(w)
+
+    def run(self, progress: Callable[[Progress], None] | None = None) -> GameResult:
+        """Play until someone announces the end (capture or time-out)."""
+        while self.referee.over is None:
+            self.cycle()
+            if progress is not None and self.world.steps % 10 == 0:
+                progress(
+                    Progress(self.world.time_s, dict(self.referee.phases), self.world.evader_distances())
+                )
+        # one more cycle so every agent hears the announcement and stops where it is
+        self.cycle()
+        return self.referee.result()

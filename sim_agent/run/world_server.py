@@ -1,0 +1,243 @@
+"""The world process of a multi-process simulation (``pe-agent --sim --world-only``).
+
+It owns the ground truth and the referee, serves every robot's simulated sensors over Zenoh
+each 100 ms cycle (paced to wall time times ``sim.speed``), applies the velocity commands the
+robots' simulated drivers send, and publishes a status summary every simulated second for
+launchers and dashboards. It starts the clock once every robot's liveliness token is up, and
+takes a robot out of the game when its token disappears.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from agent.config import Config
+from agent.maps.loader import load_map
+from agent.protocol import keys
+from agent.protocol import messages as wire
+from agent.transport.zenoh_bus import wait_for_tokens
+from agent.types import RobotId, Role
+from sim_agent.drivers.sensor_frames import FrameError, SensorFrame, decode_command, encode_frame
+from sim_agent.emulators.p2os import P2osEmulator
+from sim_agent.emulators.sick_lms import SickLmsEmulator
+from sim_agent.world import scenario
+from sim_agent.world.port import WorldRobotPort
+from sim_agent.world.referee import GameResult, Referee
+from sim_agent.world.simulator import DT_S, World
+
+log = logging.getLogger(__name__)
+
+
+class WorldServer:
+    """Runs one simulated game over an open Zenoh session."""
+
+    def __init__(
+        self, config: Config, session: zenoh.Session, world_viz: Callable[[World], None] | None = None
+    ) -> None:
+        self.config = config
+        self.session = session
+        self.game = config.game.game_id
+        grid = load_map(config.game.map, config.sim.map_resolution_m)
+        rng = np.random.default_rng(config.sim.seed)
+        robots = scenario.team(config.sim.pursuers)
+        self.starts = scenario.start_poses(
+            grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m
+        )
+        self.world = World(grid, [(r, self.starts[r]) for r in robots], config.sim, config.robot, rng)
+        self.referee = Referee(config, self.world, config.game.map)
+        self.world_viz = world_viz
+        self._world_lock = threading.Lock()
+        self._emulators: list[P2osEmulator | SickLmsEmulator] = []
+        self.ports: dict[RobotId, dict[str, str]] = {r: {} for r in robots}
+        self._start_emulators()
+        self._lock = threading.Lock()
+        self._commands: deque[tuple[RobotId, bytes]] = deque(maxlen=4096)
+        self._msgs: deque[bytes] = deque(maxlen=4096)
+        self._lost: deque[RobotId] = deque(maxlen=64)
+        self.invalid = 0
+        self._pubs = {
+            r: session.declare_publisher(keys.sim_topic(self.game, r, "sensors"), express=True)
+            for r in robots
+        }
+        self._status = session.declare_publisher(keys.sim_status(self.game))
+        self._events = session.declare_publisher(
+            keys.events(self.game), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+        )
+        self._subs = [
+            session.declare_subscriber(f"{keys.ROOT}/{self.game}/sim/*/*/cmd", self._on_cmd),
+            session.declare_subscriber(keys.all_robots_topic(self.game, "state"), self._on_msg),
+            session.declare_subscriber(keys.events(self.game), self._on_msg),
+            session.liveliness().declare_subscriber(keys.alive_all(self.game), self._on_alive),
+        ]
+
+    def _start_emulators(self) -> None:
+        """Serve each robot's base over P2OS and/or its laser as a SICK LMS, on loopback."""
+        sim = self.config.sim
+        for rid in self.world.robots:
+            port = WorldRobotPort(self.world, rid, self._world_lock)
+            if sim.base == "p2os":
+                # the emulator runs on wall time: its SIP cycle and watchdog follow the sim speed
+                emu = P2osEmulator(
+                    port,
+                    transport="tcp",
+                    max_v_mps=self.config.robot.max_v_mps,
+                    max_w_radps=self.config.robot.max_w_radps,
+                    sip_period_s=DT_S / sim.speed,
+                    watchdog_s=sim.watchdog_s / sim.speed,
+                )
+                emu.start()
+                self._emulators.append(emu)
+                self.ports[rid]["base"] = emu.url
+                if sim.laser == "mobilesim":
+                    self.ports[rid]["laser"] = "mobilesim"
+            if sim.laser == "sick":
+                lms = SickLmsEmulator(port, baud=9600, speedup=sim.speed)
+                lms.start_tcp()
+                self._emulators.append(lms)
+                self.ports[rid]["laser"] = lms.url
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        rid = keys.robot_from_key(str(sample.key_expr))
+        if rid is not None:
+            with self._lock:
+                self._commands.append((rid, sample.payload.to_bytes()))
+
+    def _on_msg(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._msgs.append(sample.payload.to_bytes())
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        rid = keys.robot_from_key(str(sample.key_expr))
+        if rid is not None and sample.kind == zenoh.SampleKind.DELETE:
+            with self._lock:
+                self._lost.append(rid)
+
+    def wait_for_robots(self, timeout_s: float) -> set[RobotId]:
+        """Block until every robot's agent is up; returns the missing ones (empty = all)."""
+        expected = set(self.world.robots)
+        seen = wait_for_tokens(self.session, self.game, expected, timeout_s)
+        return expected - seen
+
+    def _apply_inputs(self) -> None:
+        with self._lock:
+            cmds, msgs, lost = list(self._commands), list(self._msgs), list(self._lost)
+            self._commands.clear()
+            self._msgs.clear()
+            self._lost.clear()
+        for rid, payload in cmds:
+            if rid not in self.world.robots:
+                continue
+            try:
+                vel, pan = decode_command(payload)
+            except FrameError:
+                self.invalid += 1
+                continue
+            with self._world_lock:
+                # robots on the P2OS emulator take their velocity from it, not from here
+                if vel is not None and "base" not in self.ports[rid]:
+                    self.world.command(rid, *vel)
+                if pan is not None:
+                    self.world.set_camera_pan(rid, pan)
+        decoded = []
+        for payload in msgs:
+            try:
+                decoded.append(wire.decode(payload, self.game))
+            except wire.MessageError:
+                self.invalid += 1
+        self.referee.observe(decoded)
+        for rid in lost:
+            if self.referee.over is None and rid in self.world.robots and self.world.robots[rid].active:
+                log.warning("%s left the game (liveliness token gone)", rid)
+                with self._world_lock:
+                    self.world.deactivate(rid)
+
+    def _publish_frames(self) -> None:
+        w = self.world
+        laser, camera = w.laser_due(), w.camera_due()
+        frames = []
+        with self._world_lock:
+            for rid in self._pubs:
+                if not w.robots[rid].active:
+                    continue
+                scan = w.scan(rid) if laser else None  # also feeds the laser emulators
+                frames.append(
+                    (
+                        rid,
+                        SensorFrame(
+                            w.time_s,
+                            self.starts[rid],
+                            w.odometry(rid),
+                            scan if self.config.sim.laser == "sim" else None,
+                            w.detections(rid) if camera and rid.role is Role.PURSUER else None,
+                            self.ports[rid],
+                        ),
+                    )
+                )
+        for rid, frame in frames:
+            self._pubs[rid].put(encode_frame(frame))
+
+    def status(self, result: GameResult | None = None) -> dict[str, Any]:
+        w = self.world
+        return {
+            "v": 1,
+            "t": w.time_s,
+            "phases": {str(k): v for k, v in self.referee.phases.items()},
+            "dist": {str(k): round(v, 2) for k, v in w.evader_distances().items()},
+            "active": [str(r) for r, s in w.robots.items() if s.active],
+            "path_m": {str(r): round(s.path_length_m, 2) for r, s in w.robots.items()},
+            "over": self.referee.over is not None,
+            "result": result.to_json() if result else None,
+        }
+
+    def run(self, stop: threading.Event) -> GameResult:
+        """Play the game at ``sim.speed`` times wall time until it ends or ``stop`` is set."""
+        period = DT_S / self.config.sim.speed
+        self._publish_frames()
+        t0 = time.monotonic()
+        k = 0
+        linger = 0
+        while not stop.is_set():
+            k += 1
+            delay = t0 + k * period - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            self._apply_inputs()
+            if self.referee.over is not None:
+                linger += 1
+                if linger > 3:  # the robots heard it and stopped where they were
+                    break
+            with self._world_lock:
+                self.world.step()
+            timeout = self.referee.check_time()
+            if timeout is not None:
+                self._events.put(wire.encode(timeout, self.game))
+            self._publish_frames()
+            if self.world_viz is not None:
+                self.world_viz(self.world)
+            if self.world.steps % 10 == 0:
+                self._status.put(msgpack.packb(self.status(), use_bin_type=True))
+        result = self.referee.result()
+        result.extra["invalid_messages"] = self.invalid
+        self._status.put(msgpack.packb(self.status(result), use_bin_type=True))
+        return result
+
+    def close(self) -> None:
+        for emu in self._emulators:
+            try:
+                emu.stop()
+            except Exception:
+                log.debug("emulator stop failed", exc_info=True)
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)

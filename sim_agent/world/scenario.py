@@ -1,0 +1,84 @@
+"""Who starts where: the team's known start poses and the evader's hiding place.
+
+Pursuers start at the map's ``RobotHome`` cairns labelled ``pursuer<N>`` when present (the
+team's known start poses), otherwise in a seeded cluster 1 m apart around one free point.
+The evader always starts at a seeded free point far from the pursuers (at least half of the
+largest path distance), so the team has to search for it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent.maps.grid import OccupancyGrid
+from agent.navigation.follow import PlanningGrid, build_planning_grid
+from agent.types import Pose2, RobotId, Role
+
+
+def team(n_pursuers: int) -> list[RobotId]:
+    """The default team: pursuers 1..n and evader 0."""
+    return [RobotId(Role.PURSUER, i) for i in range(1, n_pursuers + 1)] + [RobotId(Role.EVADER, 0)]
+
+
+def start_poses(
+    grid: OccupancyGrid,
+    robots: list[RobotId],
+    rng: np.random.Generator,
+    radius_m: float,
+    margin_m: float = 0.12,
+) -> dict[RobotId, Pose2]:
+    """Start pose of every robot (team frame), deterministic for a given ``rng`` state."""
+    homes = [p for p in grid.poses if p.label.startswith("pursuer")]
+    seeds = [(p.pose.x_m, p.pose.y_m) for p in homes] or None
+    planner = build_planning_grid(grid, radius_m, margin_m, 0.2, seeds=seeds)
+    poses: dict[RobotId, Pose2] = {}
+    pursuers = [r for r in robots if r.role is Role.PURSUER]
+    by_label = {p.label: p.pose for p in homes}
+    if all(f"pursuer{r.number}" in by_label for r in pursuers):
+        for r in pursuers:
+            poses[r] = by_label[f"pursuer{r.number}"]
+    else:
+        centre = _random_node(planner, rng, min_clear=1.0)
+        cands = _nodes_near(planner, centre, len(pursuers))
+        for r, (x, y) in zip(pursuers, cands, strict=True):
+            poses[r] = Pose2(x, y, float(rng.uniform(-math.pi, math.pi)))
+    d = planner.distances_from([(p.x_m, p.y_m) for p in poses.values()])
+    far = np.flatnonzero(np.isfinite(d) & (d >= 0.5 * d[np.isfinite(d)].max()))
+    far = far[planner.clearance[np.unravel_index(planner.cell_of_node[far], planner.shape)] > 0.5]
+    for r in robots:
+        if r.role is Role.EVADER:
+            node = int(rng.choice(far))
+            x, y = planner.node_xy(node)
+            poses[r] = Pose2(float(x), float(y), float(rng.uniform(-math.pi, math.pi)))
+            far = far[far != node]
+    return poses
+
+
+def _random_node(planner: PlanningGrid, rng: np.random.Generator, min_clear: float) -> tuple[float, float]:
+    cells = planner.cell_of_node
+    rows, cols = np.unravel_index(cells, planner.shape)
+    ok = np.flatnonzero(planner.clearance[rows, cols] >= min_clear)
+    node = int(rng.choice(ok if len(ok) else np.arange(len(cells))))
+    x, y = planner.node_xy(node)
+    return float(x), float(y)
+
+
+def _nodes_near(planner: PlanningGrid, centre: tuple[float, float], n: int) -> list[tuple[float, float]]:
+    """``n`` reachable cell centres near ``centre``, at least 1 m apart, nearest first."""
+    d = planner.distances_from([centre])
+    order = np.argsort(d, kind="stable")
+    picked: list[tuple[float, float]] = []
+    for node in order:
+        if not np.isfinite(d[node]):
+            break
+        x, y = planner.node_xy(int(node))
+        r, c = np.unravel_index(planner.cell_of_node[int(node)], planner.shape)
+        if planner.clearance[r, c] < 0.45:
+            continue
+        if all(math.dist((float(x), float(y)), p) >= 1.0 for p in picked):
+            picked.append((float(x), float(y)))
+            if len(picked) == n:
+                return picked
+    raise ValueError(f"not enough free space near {centre} for {n} pursuers")
