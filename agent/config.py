@@ -17,11 +17,40 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-PURSUIT_POLICIES = ("global-max", "local-max", "improved-global-max", "assigned-global-max")
-EVADER_POLICIES = ("limit-cycle", "static", "random", "smart")
+
+class PursuitPolicy(StrEnum):
+    """``game.policy``: how the pursuers choose their targets (agent.coordination.policies)."""
+
+    GLOBAL_MAX = "global-max"
+    LOCAL_MAX = "local-max"
+    IMPROVED_GLOBAL_MAX = "improved-global-max"
+    ASSIGNED_GLOBAL_MAX = "assigned-global-max"
+
+
+class EvaderPolicy(StrEnum):
+    """``game.evader_policy``: how the evader moves (agent.coordination.evasion)."""
+
+    LIMIT_CYCLE = "limit-cycle"
+    STATIC = "static"
+    RANDOM = "random"
+    SMART = "smart"
+
+
+class Localization(StrEnum):
+    """``--localization``: the agent's pose source."""
+
+    SLAM = "slam"  # FastSLAM on odometry and laser (the default)
+    ODOMETRY = "odometry"  # odometry composed on the start pose
+    TRUTH = "truth"  # ground truth (simulator or MobileSim only), for comparisons
+
+
+PURSUIT_POLICIES = tuple(p.value for p in PursuitPolicy)
+EVADER_POLICIES = tuple(p.value for p in EvaderPolicy)
+LOCALIZATIONS = tuple(loc.value for loc in Localization)
 SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on an emulated robot
 SIM_LASERS = ("sim", "mobilesim", "sick")  # simulated, MobileSim's laser over P2OS, emulated SICK LMS
 SIM_DETECTORS = ("oracle", "camera")  # the world's detector model, or rendered images + marker detection
@@ -73,7 +102,6 @@ class GameConfig:
     period_s: float = 0.1
     planning_resolution_m: float = 0.2
     clearance_margin_m: float = 0.12
-    search_spacing_m: float = 3.0
     min_detection_confidence: float = 0.5
     policy: str = "improved-global-max"
     evader_policy: str = "limit-cycle"

@@ -1,4 +1,7 @@
-"""Driver interfaces: the only things the runner knows about hardware.
+"""The interfaces the runner is written against: drivers, the team bus, the visualizer, the clock.
+
+Each run mode (robot, multi-process simulation, lock-step; see :mod:`agent.wiring`) plugs in
+its own implementations: the runner knows nothing else of hardware, Zenoh, Rerun or time.
 
 A driver translates between wire bytes and SI values and fails safe. Real drivers run a
 reader thread that fills a bounded queue; :meth:`poll` drains it without blocking, so the
@@ -13,9 +16,12 @@ Contract for every driver:
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
-from agent.types import DetectionSet, LaserScan, Odometry
+from agent.protocol.messages import Message
+from agent.types import CameraFrame, DetectionSet, LaserScan, Odometry, RobotId
+from agent.viz.events import VizItem
 
 
 class DriverError(RuntimeError):
@@ -80,9 +86,52 @@ class CameraDriver(Protocol):
     def point(self, pan_rad: float, tilt_rad: float, zoom: float) -> None:
         """Aim the camera: pan CCW-positive from the robot's heading, zoom in [0, 1]."""
 
-    def poll(self) -> list[DetectionSet]:
-        """One detection set per processed frame since the last poll (empty sets included)."""
+    def poll(self) -> list[CameraFrame | DetectionSet]:
+        """What the camera produced since the last poll, oldest first: frames for the agent's
+        perception stage, or detection sets from a camera or simulator that detects itself
+        (empty sets included)."""
         ...
 
     def close(self) -> None:
         """Release the camera and its control line."""
+
+
+@dataclass(slots=True)
+class Inbox:
+    """What a bus delivered since the last drain."""
+
+    messages: list[Message] = field(default_factory=list)
+    lost: list[RobotId] = field(default_factory=list)
+
+
+class Bus(Protocol):
+    """Team communication as the runner sees it (Zenoh on robots, in-memory in lock-step)."""
+
+    def publish(self, msg: Message) -> None: ...
+
+    def drain(self) -> Inbox: ...
+
+    def close(self) -> None: ...
+
+
+class Visualizer(Protocol):
+    """Where visual items go; must never block or raise into the loop."""
+
+    def log(self, tick: int, now: float, items: tuple[VizItem, ...]) -> None: ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """An agent's time base, in seconds: the ``now`` of its ticks and the stamps of its readings.
+
+    One clock per agent: the runner and every driver that stamps readings read the same one
+    (:mod:`agent.wiring` builds them from it), since the core compares those stamps with ``now``
+    and SLAM pairs each scan with the odometry at its stamp. Robots run on the host's monotonic
+    clock (:class:`agent.clock.MonotonicClock`), simulations on the world's.
+    """
+
+    def now(self) -> float:
+        """The current time (s); never goes back."""
+        ...

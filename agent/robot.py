@@ -1,4 +1,4 @@
-"""Robot mode: one agent on real hardware (or MobileSim), on the wall clock.
+"""Robot mode: one agent on real hardware (or MobileSim), on the host's monotonic clock.
 
 ``pe-agent --role pursuer --id 1 --base /dev/pioneer0 --laser /dev/sicklms0 --camera 0``
 opens the P2OS base, the laser (MobileSim's over the P2OS link, or a SICK LMS on its own
@@ -25,9 +25,9 @@ import dataclasses
 import logging
 import math
 import threading
+from functools import partial
 
-import zenoh
-
+from agent.clock import MonotonicClock
 from agent.config import (
     LASER_MOBILESIM,
     PTZ_AUX_PORTS,
@@ -37,22 +37,21 @@ from agent.config import (
     LaserConfig,
     with_overrides,
 )
-from agent.core.step import build_context, initial_state
-from agent.drivers.p2os import MobileSimLaser, P2osBase, P2osConnection
-from agent.drivers.ptz_camera import (
-    AuxControlLine,
-    PtzCameraConfig,
-    PtzCameraDriver,
-    PtzModelName,
-    parse_video_source,
-)
-from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver, Units
+from agent.drivers.frames import parse_video_source
+from agent.drivers.p2os import MobileSimLaser, P2osBase
+from agent.drivers.p2os_link import P2osConnection
+from agent.drivers.ptz_camera import PtzCameraConfig, PtzCameraDriver, PtzModelName
+from agent.drivers.ptz_lines import AuxControlLine
+from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.maps.loader import load_map
-from agent.ports import CameraDriver, LaserDriver
+from agent.ports import CameraDriver, Clock, LaserDriver
 from agent.runtime import AgentRunner, map_path_for, run_realtime, save_team_map
-from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+from agent.transport.session import open_session
+from agent.transport.zenoh_bus import ZenohBus
 from agent.types import Pose2, RobotId
 from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
+from agent.wire.sick_lms import Units
+from agent.wiring import Drivers, RunMode, build_runner
 
 log = logging.getLogger(__name__)
 
@@ -122,18 +121,19 @@ def ptz_camera_config(camera: CameraConfig) -> PtzCameraConfig:
         serial_url=None if aux_port(camera) is not None else camera.control.strip(),
         inverted_mount=camera.inverted_mount,
         command_interval_s=camera.command_interval_s,
-        max_range_m=camera.max_range_m,
     )
 
 
-def open_laser(config: Config, connection: P2osConnection) -> LaserDriver | None:
-    """The laser of ``config.laser``: MobileSim's over ``connection``, a SICK LMS, or none."""
+def open_laser(config: Config, connection: P2osConnection, clock: Clock | None = None) -> LaserDriver | None:
+    """The laser of ``config.laser``: MobileSim's over ``connection`` (stamped on the
+    connection's clock), a SICK LMS stamping on ``clock`` (default: the host's monotonic
+    clock, the robot's), or none."""
     port = config.laser.port
     if port is None:
         return None
     if port == LASER_MOBILESIM:
         return MobileSimLaser(connection)
-    return SickLmsDriver(sick_lms_config(config.laser))
+    return SickLmsDriver(sick_lms_config(config.laser), clock=(clock or MonotonicClock()).now)
 
 
 def open_camera(config: Config, connection: P2osConnection) -> CameraDriver | None:
@@ -150,6 +150,28 @@ def open_camera(config: Config, connection: P2osConnection) -> CameraDriver | No
     )
     connection.on_aux(aux.feed, aux=n)
     return PtzCameraDriver.open(cfg, aux=aux)
+
+
+def open_drivers(config: Config, base_port: str, sim_truth: bool, clock: Clock) -> Drivers:
+    """The robot's drivers, stamping on ``clock``: the P2OS base on ``base_port`` (with
+    MobileSim's true pose when ``sim_truth``), then the laser and the camera of ``config``
+    (over the base's connection where they use it); closes what it opened if one fails."""
+    base = P2osBase.open(
+        base_port,
+        clock=clock.now,
+        sim_truth=sim_truth,
+        max_v_mps=config.robot.max_v_mps,
+        max_w_radps=config.robot.max_w_radps,
+    )
+    laser: LaserDriver | None = None
+    camera: CameraDriver | None = None
+    try:
+        laser = open_laser(config, base.connection, clock)
+        camera = open_camera(config, base.connection)
+    except BaseException:
+        Drivers(base, laser, camera).close()
+        raise
+    return Drivers(base, laser, camera)
 
 
 def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threading.Event) -> int:
@@ -171,36 +193,26 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
         grid.name,
     )
     truth = args.localization == "truth"  # only MobileSim reports its true pose
-    base = P2osBase.open(
-        args.base, sim_truth=truth, max_v_mps=config.robot.max_v_mps, max_w_radps=config.robot.max_w_radps
-    )
-    laser: LaserDriver | None = None
-    camera: CameraDriver | None = None
+    viz: RerunViz | None = None
     runner: AgentRunner | None = None
     try:
-        laser = open_laser(config, base.connection)
-        camera = open_camera(config, base.connection)
-        session = zenoh.open(
-            make_zenoh_config(
-                config.zenoh,
-                mode=args.mode,
-                connect=args.connect,
-                listen=args.listen,
-                no_multicast_scouting=args.no_multicast_scouting,
-                cfg=args.cfg,
-                config_file=args.zenoh_config,
-            )
-        )
-        bus = ZenohBus(session, config.game.game_id, me)
-        viz = None
         opened = open_recording(
             config.game.game_id, RerunSink(args.spawn, args.connect_viewer, args.save, args.serve)
         )
         if opened is not None:
             log_map(opened[0], grid)
             viz = RerunViz(opened[0], time_name="robot_time")
-        ctx = build_context(me, config, grid, start, args.localization, config.sim.seed)
-        runner = AgentRunner(initial_state(ctx), base, laser, camera, bus, viz)
+        runner = build_runner(
+            RunMode.ROBOT,
+            config,
+            me,
+            grid,
+            start,
+            localization=args.localization,
+            open_drivers=partial(open_drivers, config, args.base, truth),
+            open_bus=lambda: ZenohBus(open_session(config.zenoh, args), config.game.game_id, me),
+            viz=viz,
+        )
         run_realtime(runner, config.game.period_s, stop)
         return 0
     finally:
@@ -208,7 +220,5 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
             runner.close()
             if args.save_map is not None:
                 save_team_map(runner.state, map_path_for(args.save_map, me, several=False))
-        else:
-            for d in (camera, laser, base):
-                if d is not None:
-                    d.close()
+        elif viz is not None:
+            viz.close()

@@ -4,7 +4,9 @@ Each tick it drains the drivers and the bus (whose callbacks only enqueue into b
 queues), calls the pure :func:`agent.core.step.step`, and dispatches the outputs: velocity to
 the base, camera pan to the camera, messages to the bus, items to the visualizer. The same
 ``AgentRunner.tick`` is called by the wall-clock loop on a robot, by the sim-frame loop in
-multi-process simulation and by the lock-step simulator.
+multi-process simulation and by the lock-step simulator; :mod:`agent.wiring` builds the runner
+for each of them. The runner keeps running statistics of the core's step time, bounded however
+long a robot runs.
 """
 
 from __future__ import annotations
@@ -12,16 +14,18 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from collections import deque
 from pathlib import Path
-from typing import Protocol
 
-from agent.core.step import AgentState, Inputs, Outputs, step, team_map
+import numpy as np
+
+from agent.core.fold import team_map
+from agent.core.state import AgentState, Inputs, Outputs
+from agent.core.step import step
 from agent.estimation.occupancy import to_occupancy_grid
 from agent.maps.ros import save_ros_map
-from agent.ports import BaseDriver, CameraDriver, LaserDriver
-from agent.protocol.messages import Message
-from agent.types import RobotId
+from agent.ports import BaseDriver, Bus, CameraDriver, Clock, LaserDriver, Visualizer
+from agent.types import CameraFrame, DetectionSet, LogLevel, RobotId
 from agent.viz.events import VizItem
 
 log = logging.getLogger(__name__)
@@ -48,32 +52,6 @@ def map_path_for(path: Path, me: RobotId, several: bool) -> Path:
     return path.with_name(f"{path.stem}.{me.role.value}{me.number}.yaml")
 
 
-@dataclass(slots=True)
-class Inbox:
-    """What a bus delivered since the last drain."""
-
-    messages: list[Message] = field(default_factory=list)
-    lost: list[RobotId] = field(default_factory=list)
-
-
-class Bus(Protocol):
-    """Team communication as the runner sees it (Zenoh on robots, in-memory in lock-step)."""
-
-    def publish(self, msg: Message) -> None: ...
-
-    def drain(self) -> Inbox: ...
-
-    def close(self) -> None: ...
-
-
-class Visualizer(Protocol):
-    """Where visual items go; must never block or raise into the loop."""
-
-    def log(self, tick: int, now: float, items: tuple[VizItem, ...]) -> None: ...
-
-    def close(self) -> None: ...
-
-
 class NullViz:
     """Visualization off."""
 
@@ -84,8 +62,44 @@ class NullViz:
         return None
 
 
+STEP_WINDOW = 4096
+"""Step times kept for percentiles: the last 4096 ticks (6.8 min at 10 Hz; all of a 300-s game)."""
+
+
+class StepTimes:
+    """Running statistics of the core's step time (s): count, mean and max over every tick,
+    percentiles over the last ``window`` ticks (``recent_s``). Fixed size, however long it runs."""
+
+    __slots__ = ("count", "max_s", "recent_s", "total_s")
+
+    def __init__(self, window: int = STEP_WINDOW) -> None:
+        self.count = 0
+        self.total_s = 0.0
+        self.max_s = 0.0
+        self.recent_s: deque[float] = deque(maxlen=window)
+
+    def add(self, step_s: float) -> None:
+        self.count += 1
+        self.total_s += step_s
+        self.max_s = max(self.max_s, step_s)
+        self.recent_s.append(step_s)
+
+    @property
+    def mean_s(self) -> float:
+        return self.total_s / self.count if self.count else 0.0
+
+    def percentile_s(self, q: float) -> float:
+        """The ``q``-th percentile (0..100) of the recent step times (0 before the first tick)."""
+        return float(np.percentile(np.asarray(self.recent_s), q)) if self.recent_s else 0.0
+
+
 class AgentRunner:
-    """Holds one agent's state and its adapters; ``tick(now)`` runs one control cycle."""
+    """Holds one agent's state, its adapters and its clock; ``tick(now)`` runs one control cycle.
+
+    ``now`` is a time on ``clock``, the clock the agent's drivers stamp their readings on (the
+    robot loop reads it; the simulations tick at the world time they were handed, which is what
+    their clock reads). Build runners with :func:`agent.wiring.build_runner`.
+    """
 
     def __init__(
         self,
@@ -95,11 +109,14 @@ class AgentRunner:
         camera: CameraDriver | None,
         bus: Bus,
         viz: Visualizer | None = None,
+        *,
+        clock: Clock,
     ) -> None:
         self.state = state
         self.base, self.laser, self.camera, self.bus = base, laser, camera, bus
         self.viz: Visualizer = viz or NullViz()
-        self.step_times_s: list[float] = []
+        self.clock = clock
+        self.step_times = StepTimes()
         self.last_outputs: Outputs | None = None
 
     def tick(self, now: float) -> Outputs:
@@ -109,24 +126,27 @@ class AgentRunner:
             for name, d in (("base", self.base), ("laser", self.laser), ("camera", self.camera))
             if d is not None and d.fault
         )
+        seen = self.camera.poll() if self.camera else []
         inputs = Inputs(
             odometry=tuple(self.base.poll()),
             scans=tuple(self.laser.poll()) if self.laser else (),
-            detections=tuple(self.camera.poll()) if self.camera else (),
+            frames=tuple(f for f in seen if isinstance(f, CameraFrame)),
+            detections=tuple(d for d in seen if isinstance(d, DetectionSet)),
             messages=tuple(inbox.messages),
             peers_lost=tuple(inbox.lost),
             faults=faults,
         )
         t0 = time.perf_counter()
         self.state, out = step(self.state, inputs, now)
-        self.step_times_s.append(time.perf_counter() - t0)
+        self.step_times.add(time.perf_counter() - t0)
         self.base.command_velocity(*out.command)
         if self.camera is not None:
             self.camera.point(out.camera_pan_rad, 0.0, 0.0)
         for m in out.publish:
             self.bus.publish(m)
         for level, text in out.log:
-            log.log(logging.WARNING if level == "WARN" else logging.INFO, "%s: %s", self.state.ctx.me, text)
+            level_no = logging.WARNING if level is LogLevel.WARN else logging.INFO
+            log.log(level_no, "%s: %s", self.state.ctx.me, text)
         try:
             self.viz.log(self.state.tick, now, out.viz)
         except Exception:  # visualization must never break the control loop
@@ -149,15 +169,16 @@ class AgentRunner:
 
 
 def run_realtime(runner: AgentRunner, period_s: float, stop: threading.Event) -> None:
-    """Tick at a fixed period on the monotonic clock until ``stop`` is set (robot mode)."""
-    t0 = time.monotonic()
+    """Tick at a fixed period on the runner's clock until ``stop`` is set (robot mode; the
+    clock must run at wall speed, as :class:`agent.clock.MonotonicClock` does)."""
+    clock = runner.clock
+    t0 = clock.now()
     k = 0
     while not stop.is_set():
-        now = time.monotonic() - t0
-        runner.tick(now)
+        runner.tick(clock.now())
         k += 1
-        delay = t0 + k * period_s - time.monotonic()
+        delay = t0 + k * period_s - clock.now()
         if delay < 0:
-            k = int((time.monotonic() - t0) / period_s) + 1  # overran: skip, don't burst
+            k = int((clock.now() - t0) / period_s) + 1  # overran: skip, don't burst
             continue
         stop.wait(delay)

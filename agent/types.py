@@ -15,6 +15,8 @@ from enum import Enum, StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
+Point = tuple[float, float]  # a position in metres (x, y), in the frame of its context
+
 
 def readonly(a: NDArray[np.float64]) -> NDArray[np.float64]:
     """Return ``a`` with its writeable flag cleared (frozen dataclasses do not freeze arrays)."""
@@ -33,6 +35,25 @@ class Role(StrEnum):
     PURSUER = "pursuer"
     EVADER = "evader"
     WORLD = "world"  # the simulator's referee (announces time-outs); never a robot
+
+
+class Phase(StrEnum):
+    """What a robot is doing (shared in its RobotState)."""
+
+    SEARCH = "search"  # pursuer: the evader is not tracked
+    PURSUE = "pursue"  # pursuer: tracking the evader
+    FLEE = "flee"  # evader: a pursuer is near (or the smart evader always)
+    HIDE = "hide"  # evader: heading for a hiding place
+    WANDER = "wander"  # random evader
+    IDLE = "idle"  # static evader
+    STOPPED = "stopped"  # the game is over
+
+
+class LogLevel(StrEnum):
+    """Severity of a line the core asks the runner to log."""
+
+    INFO = "INFO"
+    WARN = "WARN"
 
 
 @dataclass(frozen=True, slots=True, order=True)
@@ -121,7 +142,8 @@ class LaserScan:
 
     @property
     def bearings_rad(self) -> NDArray[np.float64]:
-        return self.angle_min_rad + self.angle_increment_rad * np.arange(len(self.ranges_m))
+        n = len(self.ranges_m)
+        return self.angle_min_rad + self.angle_increment_rad * np.arange(n, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,6 +162,24 @@ class Detection:
 
 
 @dataclass(frozen=True, slots=True)
+class CameraFrame:
+    """One camera image with the pan, tilt and zoom the head had when it was taken.
+
+    ``image`` is H x W x 3 BGR (OpenCV's order), read-only; ``optics`` the camera's
+    intrinsics and mount; ``zoom`` in [0, 1] (wide to tele).
+    Drivers yield frames; detection is a perception stage of the agent, which pairs each frame
+    with the laser scan of the same tick.
+    """
+
+    stamp_s: float
+    image: NDArray[np.uint8]
+    optics: CameraModel
+    pan_rad: float
+    tilt_rad: float = 0.0
+    zoom: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
 class DetectionSet:
     """All evader candidates from one camera frame (possibly none: a negative observation)."""
 
@@ -148,3 +188,44 @@ class DetectionSet:
     camera_pan_rad: float = 0.0
     fov_rad: float = math.radians(60.0)
     max_range_m: float = 8.0
+
+
+@dataclass(frozen=True, slots=True)
+class CameraModel:
+    """Intrinsics and mounting of a pan-tilt-zoom camera.
+
+    ``hfov_wide_rad`` is the horizontal field of view at zoom 0; the focal length grows
+    linearly with zoom up to ``zoom_ratio`` times at zoom 1. ``mount`` is the pan axis on the
+    robot (``theta_rad``: where pan 0 looks); ``height_m`` the optical centre above the floor.
+    """
+
+    width_px: int = 320
+    height_px: int = 240
+    hfov_wide_rad: float = math.radians(48.8)
+    zoom_ratio: float = 12.0
+    mount: Pose2 = field(default_factory=lambda: Pose2(0.0, 0.0, 0.0))
+    height_m: float = 0.45
+
+    @property
+    def cx_px(self) -> float:
+        return (self.width_px - 1) / 2.0
+
+    @property
+    def cy_px(self) -> float:
+        return (self.height_px - 1) / 2.0
+
+    def focal_px(self, zoom: float = 0.0) -> float:
+        """Focal length in pixels at ``zoom`` in [0, 1]."""
+        z = min(max(zoom, 0.0), 1.0)
+        wide = (self.width_px / 2.0) / math.tan(self.hfov_wide_rad / 2.0)
+        return wide * (1.0 + (self.zoom_ratio - 1.0) * z)
+
+    def hfov_rad(self, zoom: float = 0.0) -> float:
+        """Horizontal field of view at ``zoom``."""
+        return 2.0 * math.atan((self.width_px / 2.0) / self.focal_px(zoom))
+
+    def column_bearing(self, u_px: float, pan_rad: float, zoom: float = 0.0) -> float:
+        """Bearing (rad, robot frame, from the camera) of image column ``u_px``."""
+        return wrap_angle(
+            self.mount.theta_rad + pan_rad - math.atan((u_px - self.cx_px) / self.focal_px(zoom))
+        )

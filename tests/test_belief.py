@@ -10,7 +10,7 @@ import pytest
 from agent.estimation import belief as bel
 from agent.estimation.belief import Frame
 from agent.maps.loader import load_map
-from agent.navigation.follow import build_planning_grid
+from agent.maps.planning import build_planning_grid
 
 GRID = load_map("corridor")
 PLANNER = build_planning_grid(GRID, 0.26, 0.12, 0.2, seeds=[(1.5, 6.5)])

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from agent.estimation.carmen import CarmenFormatError, CarmenLaser, CarmenOdom, read_carmen
-from agent.estimation.fastslam import compose
 from agent.estimation.slam_eval import (
     Relations,
     align_rigid,
@@ -18,6 +17,7 @@ from agent.estimation.slam_eval import (
     match_stamps,
     relations_error,
 )
+from agent.estimation.slam_geometry import compose
 from agent.types import BeamFlag
 
 LOG = """\

@@ -9,7 +9,8 @@ import pytest
 
 from agent.config import load_config
 from agent.coordination.policies import CAPTURE_AIM
-from agent.core.step import Inputs, build_context, initial_state, step
+from agent.core.state import Inputs, build_context, initial_state
+from agent.core.step import step
 from agent.maps.loader import load_map
 from agent.protocol.messages import EvaderReport, GameOver, RobotState
 from agent.types import Detection, DetectionSet, Odometry, Pose2, RobotId, Role
@@ -35,7 +36,7 @@ def test_step_does_not_modify_its_input_state() -> None:
     before = copy.copy(s1)
     s2, _ = step(s1, Inputs(odometry=(odo(0.2, 2.1, 7.0),)), 0.2)
     assert s0.pose is None and s0.tick == 0
-    assert s1.tick == before.tick and s1.pose == before.pose and s1.path == before.path
+    assert s1.tick == before.tick and s1.pose == before.pose and s1.nav.path == before.nav.path
     assert s2.tick == 2 and s2.pose == Pose2(2.1, 7.0, 0.0)
 
 
@@ -96,8 +97,8 @@ def test_team_sighting_starts_pursuit() -> None:
     rep = EvaderReport(P1, 0.1, Pose2(5.0, 7.0, 0.0), (8.0, 7.0))
     s, _ = step(s, Inputs(odometry=(odo(0.1, 2.0, 7.0),), messages=(rep,)), 0.1)
     r = CAPTURE_AIM * CFG.game.capture_radius_m
-    assert s.phase == "pursue" and s.goal is not None
-    assert s.goal == pytest.approx((8.0 - r, 7.0), abs=0.15)
+    assert s.phase == "pursue" and s.nav.goal is not None
+    assert s.nav.goal == pytest.approx((8.0 - r, 7.0), abs=0.15)
 
 
 def test_pursuers_agree_on_distinct_search_targets_and_drop_a_lost_peer() -> None:
@@ -113,9 +114,9 @@ def test_pursuers_agree_on_distinct_search_targets_and_drop_a_lost_peer() -> Non
     assert a.decision is not None and b.decision is not None
     assert a.decision.targets == b.decision.targets and set(a.decision.targets) == {P1, P2}
     assert a.decision.targets[P1] != a.decision.targets[P2]
-    assert a.goal == a.decision.targets[P1] and b.goal == b.decision.targets[P2]
+    assert a.nav.goal == a.decision.targets[P1] and b.nav.goal == b.decision.targets[P2]
     b, out = step(b, Inputs(odometry=(odo(2.1, 2.0, 7.5),), peers_lost=(P1,)), 2.1)
-    assert P1 in b.lost and P1 not in b.peers
+    assert P1 in b.peers.lost and P1 not in b.peers.states
     assert b.decision is not None and set(b.decision.targets) == {P2}
     assert any("lost" in text for _, text in out.log)
 
@@ -138,3 +139,34 @@ def test_pursuer_draws_its_belief_role_and_targets() -> None:
     assert grids[0].resolution_m == pytest.approx(0.4) and max(grids[0].pixels) == 255
     paths = {v.path for v in out.viz}
     assert {"world/agents/pursuer1/role", "world/agents/pursuer1/targets"} <= paths
+
+
+def _mass_near(s, x: float, y: float, radius_m: float) -> float:  # type: ignore[no-untyped-def]
+    cells = s.ctx.cells
+    near = (cells.node_x_m - x) ** 2 + (cells.node_y_m - y) ** 2 < radius_m**2
+    return float(s.belief.p[near].sum())
+
+
+@pytest.mark.parametrize("range_m", [None, 3.0])
+def test_a_confident_sighting_without_laser_range_never_clears_the_belief(range_m: float | None) -> None:
+    """The robot-mode bug: a marker the camera sees but the laser gives no range for (every
+    sighting on a robot whose camera driver had no scan) was a *negative* observation that
+    cleared the footprint where the evader stood. It is a bearing-only detection: mass along
+    the bearing grows, and the report tells the team the bearing, not a miss."""
+    start = state_for(P1)
+    ahead = _mass_near(start, 5.0, 7.0, 0.6)  # the evader 3 m ahead, inside the camera's view
+    det = DetectionSet(0.1, (Detection(0.0, range_m, confidence=0.9),))
+    s, out = step(start, Inputs(odometry=(odo(0.1, 2.0, 7.0),), detections=(det,)), 0.1)
+    (report,) = [m for m in out.publish if isinstance(m, EvaderReport)]
+    s, _ = step(s, Inputs(odometry=(odo(0.2, 2.0, 7.0),)), 0.2)  # own frames fold a tick late
+    assert _mass_near(s, 5.0, 7.0, 0.6) > 5.0 * ahead
+    miss, _ = step(start, Inputs(odometry=(odo(0.1, 2.0, 7.0),), detections=(DetectionSet(0.1, ()),)), 0.1)
+    miss, _ = step(miss, Inputs(odometry=(odo(0.2, 2.0, 7.0),)), 0.2)
+    assert _mass_near(miss, 5.0, 7.0, 0.6) < 0.5 * ahead  # a real miss does clear it
+    if range_m is None:
+        assert report.position is None and report.bearing_rad == pytest.approx(0.0)
+        # no range: the mass spreads along the ray, not onto one point
+        assert _mass_near(s, 7.0, 7.0, 0.6) > 5.0 * _mass_near(start, 7.0, 7.0, 0.6)
+        assert _mass_near(s, 3.5, 8.5, 0.6) < 0.1 * _mass_near(start, 3.5, 8.5, 0.6)  # off the bearing
+    else:
+        assert report.position == pytest.approx((5.0, 7.0)) and report.bearing_rad is None

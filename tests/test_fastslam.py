@@ -15,27 +15,21 @@ from scipy.stats import multivariate_normal
 from test_scan_lines import raycast
 
 from agent.estimation.fastslam import (
-    SlamConfig,
-    SlamState,
-    associate,
     best_map,
     best_pose,
     best_trajectory,
-    compose,
-    init_line,
     init_slam,
-    line_jacobians,
-    low_variance_resample,
-    motion_covariance,
-    pose_proposal,
-    predict_line,
     slam_update,
     slam_update_lines,
-    wrap,
 )
 from agent.estimation.occupancy import GridConfig, build_grid, grid_image, to_occupancy_grid
 from agent.estimation.scan_lines import LineSet
+from agent.estimation.slam_association import associate
 from agent.estimation.slam_eval import ate, relative
+from agent.estimation.slam_geometry import compose, wrap
+from agent.estimation.slam_landmarks import init_line, line_jacobians, predict_line
+from agent.estimation.slam_particles import low_variance_resample, motion_covariance, pose_proposal
+from agent.estimation.slam_types import SlamConfig, SlamState
 from agent.maps.grid import FREE, OCCUPIED, UNKNOWN
 from agent.maps.ros import load_ros_map, save_ros_map
 from agent.types import Pose2

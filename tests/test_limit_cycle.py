@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -161,8 +162,8 @@ def drive(tmp: Path, w: float, h: float, homes: dict[RobotId, tuple[float, float
     decision = Decision("improved-global-max", False, dict(goals), dict.fromkeys(goals, "searcher"))
     while game.world.time_s < limit_s and len(arrived) < len(goals):
         for rid in goals:
-            st = game.runners[rid].state
-            st.decision, st.decided_s = decision, round(game.world.time_s + 0.1, 9)  # the tick's own time
+            runner = game.runners[rid]  # the tick's own time, so the policy keeps the forced decision
+            runner.state = replace(runner.state, decision=decision, decided_s=round(game.world.time_s + 0.1, 9))
         game.cycle()
         for rid, g in goals.items():
             p = game.world.robots[rid].pose

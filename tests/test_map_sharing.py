@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from agent.config import load_config
-from agent.core.step import team_map
+from agent.core.fold import team_map
 from agent.estimation import map_merge
 from agent.estimation.occupancy import GridConfig, LogOddsGrid
 from agent.protocol import messages as wire
-from agent.protocol.messages import MapUpdate, MessageError
+from agent.protocol.messages import PROTOCOL_VERSION, MapUpdate, MessageError
 from agent.types import RobotId, Role
 from sim_agent.run.lockstep import LockstepGame
 
@@ -41,7 +41,7 @@ def test_map_message_round_trip_quantises_to_a_sixteenth() -> None:
 
 
 def _raw_map(**over: object) -> bytes:
-    d: dict[str, object] = {"v": 1, "game": "g", "from": "pursuer/1", "t": 1.0, "type": "map",
+    d: dict[str, object] = {"v": PROTOCOL_VERSION, "game": "g", "from": "pursuer/1", "t": 1.0, "type": "map",
                             "res": 0.05, "origin": [0.0, 0.0], "size": [4, 3],
                             "cells": zlib.compress(bytes(12))}
     d.update(over)
@@ -138,7 +138,8 @@ def test_maps_travel_between_two_zenoh_buses_on_loopback() -> None:
 
     import zenoh
 
-    from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+    from agent.transport.session import make_zenoh_config
+    from agent.transport.zenoh_bus import ZenohBus
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

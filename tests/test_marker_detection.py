@@ -7,28 +7,37 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
 
 from agent.config import load_config
-from agent.estimation.marker_detection import (
+from agent.core.perceive import MarkerPerception
+from agent.estimation.perception.detector import MarkerDetector, detection_to_map
+from agent.estimation.perception.laser_support import (
     SIDE_NEARER,
-    CameraModel,
     LaserSupport,
-    MarkerConfig,
-    MarkerDetector,
     ScanPoints,
-    detection_to_map,
     laser_support,
     range_from_scan,
     robot_bulge,
 )
+from agent.estimation.perception.markers import MarkerConfig
 from agent.maps.grid import OCCUPIED, OccupancyGrid
 from agent.maps.loader import load_map
 from agent.ports import CameraDriver
-from agent.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, RobotId, Role
+from agent.types import (
+    BeamFlag,
+    CameraFrame,
+    CameraModel,
+    Detection,
+    DetectionSet,
+    LaserScan,
+    Pose2,
+    RobotId,
+    Role,
+)
 from sim_agent.benchmarks import camera as bench_camera
 from sim_agent.run.lockstep import LockstepGame
 from sim_agent.world.camera import SimCamera, SimCameraConfig, WorldView
@@ -500,34 +509,37 @@ def test_camera_model_field_of_view() -> None:
 # --- the simulated camera driver --------------------------------------------------------------
 
 
-def test_sim_camera_detects_and_tracks() -> None:
+def test_sim_camera_frames_carry_the_pan_they_were_taken_at() -> None:
+    """The simulated camera yields images only; the agent's perception stage finds the marker
+    in them with the laser scan, and the pedestal follows point() at its slew rate."""
     grid = room()
     state = {"t": 0.0}
     robot = Pose2(1.5, 5.0, 0.0)
     evader = evader_at(4.0, 6.8)  # ~36 deg left: outside the 48.8 deg view at pan 0
+    scan = simulate_scan(grid, robot, [evader], n_beams=361)
 
     def world() -> WorldView:
         state["t"] += 0.25
-        return WorldView(state["t"], grid, robot, [evader], (),
-                         simulate_scan(grid, robot, [evader], n_beams=361))
+        return WorldView(state["t"], grid, robot, [evader], ())
 
     cam = SimCamera(world, SimCameraConfig(), seed=1)
     assert isinstance(cam, CameraDriver)
+    perception = MarkerPerception()
     cam.point(0.0, 0.0, 0.0)
-    first = cam.poll()
-    assert len(first) == 1 and first[0].detections == ()
+    (first,) = cam.poll()
+    assert isinstance(first, CameraFrame) and first.pan_rad == 0.0 and first.stamp_s == 0.25
+    assert not first.image.flags.writeable and first.optics == SimCameraConfig().camera
+    assert perception.detect(first, scan).detections == ()
     cam.point(0.6, 0.0, 0.0)
-    seen = []
+    seen, pans = [], []
     for _ in range(6):
-        for dset in cam.poll():
-            seen += dset.detections
+        for frame in cam.poll():
+            pans.append(frame.pan_rad)
+            seen += perception.detect(frame, scan).detections
+    assert pans == sorted(pans) and pans[-1] == pytest.approx(0.6)  # slewing at 80 deg/s
     bearing, rng_m = truth_polar(robot, evader.pose)
     assert seen and abs(seen[-1].bearing_rad - bearing) <= math.radians(1.0)
     assert seen[-1].range_m == pytest.approx(rng_m, abs=0.15)
-    cam.track()
-    for _ in range(12):
-        cam.poll()
-    assert cam.pose.pan_rad == pytest.approx(bearing, abs=math.radians(3.0))
     cam.close()
     assert cam.poll() == []
 
@@ -553,12 +565,14 @@ def test_sim_camera_with_zoom_and_tilt(tilt: float, zoom: float) -> None:
     stamps = iter(np.arange(0.0, 100.0, 1.0))
 
     def world() -> WorldView:
-        return WorldView(float(next(stamps)), grid, robot, [evader], (), scan)
+        return WorldView(float(next(stamps)), grid, robot, [evader], ())
 
     cam = SimCamera(world, SimCameraConfig(tilt_limits_rad=(-0.5, 0.5)), seed=2)
     cam.point(0.0, tilt, zoom)
     for _ in range(3):
-        (dset,) = cam.poll()
+        (frame,) = cam.poll()
+    assert (frame.tilt_rad, frame.zoom) == pytest.approx((tilt, zoom))
+    dset = MarkerPerception().detect(frame, scan)
     assert dset.fov_rad == pytest.approx(CAM.hfov_rad(zoom))
     bearing, rng_m = truth_polar(robot, evader.pose)
     best = dset.detections[0]
@@ -569,32 +583,38 @@ def test_sim_camera_with_zoom_and_tilt(tilt: float, zoom: float) -> None:
 # --- camera detection in whole lock-step games and the benchmark's scoring ------------------------
 
 
-def test_lockstep_game_with_camera_detection_ends_in_capture(monkeypatch: pytest.MonkeyPatch) -> None:
-    """``--detector camera``: every detection set the pursuers get comes from a rendered frame
-    through the marker detector (the camera's 48.8 deg view, not the oracle's 60 deg), the
-    sightings point at the true evader, and the game ends in capture without collisions."""
+def test_lockstep_game_with_camera_detection_ends_in_capture() -> None:
+    """``--detector camera``: the world hands the pursuers rendered frames, each pursuer's
+    perception stage detects the marker (the camera's 48.8 deg view, not the oracle's 60 deg)
+    with its own laser scan, the sightings point at the true evader and carry laser ranges,
+    and the game ends in capture without collisions."""
     cfg = load_config(None, sim={"seed": 3, "detector": "camera"}, game={"max_time_s": 300.0})
     game = LockstepGame(cfg)
     world = game.world
     assert isinstance(world.cameras, RenderedCameras)
     delivered: list[DetectionSet] = []
     on_target: list[float] = []
-    detections = world.detections
+    ranged: list[bool] = []
 
-    def recording(rid: RobotId) -> DetectionSet | None:
-        ds = detections(rid)
-        if ds is not None:
+    class Recording:
+        def __init__(self, rid: RobotId, inner: MarkerPerception) -> None:
+            self.rid, self.inner = rid, inner
+
+        def detect(self, frame: CameraFrame, scan: LaserScan | None) -> DetectionSet:
+            ds = self.inner.detect(frame, scan)
             delivered.append(ds)
             evader = next(r.pose for r in world.robots.values() if r.rid.role is Role.EVADER)
-            bearing, _ = truth_polar(world.robots[rid].pose, evader)
-            on_target.extend(
-                abs(math.remainder(d.bearing_rad - bearing, math.tau))
-                for d in ds.detections
-                if d.confidence >= cfg.game.min_detection_confidence
-            )
-        return ds
+            bearing, _ = truth_polar(world.robots[self.rid].pose, evader)
+            for d in ds.detections:
+                if d.confidence >= cfg.game.min_detection_confidence:
+                    on_target.append(abs(math.remainder(d.bearing_rad - bearing, math.tau)))
+                    ranged.append(d.range_m is not None)
+            return ds
 
-    monkeypatch.setattr(world, "detections", recording)
+    for rid, runner in game.runners.items():
+        if rid.role is Role.PURSUER:
+            ctx = runner.state.ctx
+            runner.state = replace(runner.state, ctx=replace(ctx, perception=Recording(rid, ctx.perception)))
     r = game.run()
     assert r.captured and r.reason == "capture", r
     assert r.robot_robot_collisions == 0 and r.robot_wall_collisions == 0
@@ -602,6 +622,7 @@ def test_lockstep_game_with_camera_detection_ends_in_capture(monkeypatch: pytest
     assert all(ds.fov_rad == pytest.approx(CAM.hfov_rad(0.0)) for ds in delivered)
     hits = [e for e in on_target if e <= math.radians(1.0)]
     assert len(hits) >= 20 and len(hits) >= 0.5 * len(on_target)
+    assert sum(ranged) >= 0.8 * len(ranged)  # the laser gives the sightings their range
 
 
 def test_bench_scores_true_and_false_positives() -> None:

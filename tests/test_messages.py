@@ -20,7 +20,7 @@ SAMPLES = [
     RobotState(E0, 0.0, Pose2(0.0, 0.0, 0.0), 0.0, 0.0, "wander"),
     EvaderReport(P1, 3.2, Pose2(1.0, 1.0, 0.0), (4.0, 5.0), (0.1, 0.0, 0.0, 0.2), 0.3, 1.0, 8.0),
     EvaderReport(P1, 3.3, Pose2(1.0, 1.0, 0.0), None),
-    EvaderReport(P1, 3.4, Pose2(1.0, 1.0, 0.0), None, None, 0.2, 1.0, 8.0, bytes(range(8)), 123456789),
+    EvaderReport(P1, 3.4, Pose2(1.0, 1.0, 0.0), None, None, 0.2, 1.0, 8.0, 0.7, 0.02),
     GameOver(E0, 71.2, "capture", P1, 0.79),
     GameOver(RobotId(Role.WORLD, 0), 300.0, "timeout"),
 ]
@@ -68,16 +68,15 @@ def test_malformed_fields_are_rejected(field: str, value: object, match: str) ->
 @pytest.mark.parametrize(
     ("field", "value", "match"),
     [
-        ("seen", b"abc", "seen"),
-        ("seen", [1, 2], "seen"),
-        ("cells", -1, "cells"),
-        ("cells", 1 << 33, "cells"),
-        ("cells", True, "cells"),
+        ("bearing", b"abc", "bearing"),
+        ("bearing", [1.0], "bearing"),
+        ("bearing", [math.nan, 0.1], "bearing"),
+        ("bearing", [True, 0.1], "bearing"),
         ("cam", [0.0, 1.0], "cam"),
     ],
 )
 def test_malformed_report_fields_are_rejected(field: str, value: object, match: str) -> None:
-    """A camera report whose cast footprint or grid fingerprint is malformed is refused."""
+    """A camera report whose bearing-only sighting or camera footprint is malformed is refused."""
     d = msgpack.unpackb(wire.encode(SAMPLES[4], "g1"))
     d[field] = value
     with pytest.raises(MessageError, match=match):

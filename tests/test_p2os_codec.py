@@ -11,35 +11,33 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from agent.drivers.p2os import (
+from agent.wire.mobilesim import SimStat, decode_sim_laser, decode_simstat
+from agent.wire.p2os import (
     ARG_INT,
     MAX_PAYLOAD,
     P2DX,
     Cmd,
     P2osDecodeError,
     PacketReader,
-    SimStat,
-    Sip,
-    SipOdometry,
     build_packet,
     checksum,
     command,
-    decode_command,
     decode_config,
     decode_seraux,
-    decode_sim_laser,
-    decode_simstat,
-    decode_sip,
     decode_sync2,
+    vel2,
+    wheel_units,
+)
+from agent.wire.p2os_sip import Sip, SipOdometry, decode_sip
+from sim_agent.emulators.p2os_robot_side import (
+    decode_command,
     encode_config,
     encode_seraux,
     encode_sim_laser,
     encode_simstat,
     encode_sip,
     encode_sync2,
-    vel2,
     vel2_units,
-    wheel_units,
 )
 
 # --------------------------------------------------------------------------------------------

@@ -25,19 +25,8 @@ import numpy as np
 import pytest
 import serial
 
-from agent.drivers.p2os import (
-    Cmd,
-    MobileSimLaser,
-    P2osBase,
-    P2osConfig,
-    PacketReader,
-    RobotIdentity,
-    build_packet,
-    close_on_signals,
-    command,
-    decode_sip,
-    encode_sync2,
-)
+from agent.drivers.p2os import MobileSimLaser, P2osBase, close_on_signals
+from agent.drivers.p2os_link import P2osConfig
 from agent.ports import (
     BaseDriver,
     DeviceNotFound,
@@ -46,7 +35,10 @@ from agent.ports import (
     ProtocolError,
 )
 from agent.types import BeamFlag, LaserScan, Odometry, Pose2, wrap_angle
+from agent.wire.p2os import Cmd, PacketReader, RobotIdentity, build_packet, command
+from agent.wire.p2os_sip import decode_sip
 from sim_agent.emulators.p2os import P2osEmulator
+from sim_agent.emulators.p2os_robot_side import encode_sync2
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -597,7 +589,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 _DRIVE_UNTIL_SIGNALLED = """
 import sys, time
-from agent.drivers.p2os import P2osBase, P2osConfig, close_on_signals
+from agent.drivers.p2os import P2osBase, close_on_signals
+from agent.drivers.p2os_link import P2osConfig
 
 with P2osBase.open(P2osConfig(sys.argv[1], keepalive_s=0.1)) as base:
     close_on_signals(base)  # SIGTERM, SIGHUP; SIGINT unwinds the with block

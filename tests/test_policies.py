@@ -11,10 +11,11 @@ import pytest
 from agent.config import GameConfig, load_config
 from agent.coordination import evasion, intercept, policies, search
 from agent.coordination.policies import CAPTURE_AIM
-from agent.core.step import Inputs, build_context, initial_state, step
+from agent.core.state import Inputs, build_context, initial_state
+from agent.core.step import step
 from agent.estimation import belief as bel
 from agent.maps.grid import OCCUPIED, OccupancyGrid
-from agent.navigation.follow import build_planning_grid
+from agent.maps.planning import build_planning_grid
 from agent.protocol.messages import RobotState
 from agent.types import Odometry, Pose2, RobotId, Role
 
@@ -294,7 +295,7 @@ def test_random_evader_wanders_reproducibly_ignoring_pursuers() -> None:
     near_ = RobotState(P1, 0.1, Pose2(18.5, 11.0, 0.0), 0.5, 0.0, "pursue")
     a, _ = step(a, Inputs(odometry=(odo(0.1, 20.0, 11.0),), messages=(far,)), 0.1)
     b, _ = step(b, Inputs(odometry=(odo(0.1, 20.0, 11.0),), messages=(near_,)), 0.1)
-    assert a.phase == b.phase == "wander" and a.goal == b.goal is not None
+    assert a.phase == b.phase == "wander" and a.nav.goal == b.nav.goal is not None
 
 
 def test_limit_cycle_evader_hides_then_flees_in_danger() -> None:
@@ -302,7 +303,7 @@ def test_limit_cycle_evader_hides_then_flees_in_danger() -> None:
     s = evader_state("limit-cycle")
     far = RobotState(P1, 0.1, Pose2(2.0, 7.0, 0.0), 0.0, 0.0, "search")
     s, _ = step(s, Inputs(odometry=(odo(0.1, 20.0, 11.0),), messages=(far,)), 0.1)
-    assert s.phase == "hide" and s.goal is not None and math.dist(s.goal, (2.0, 7.0)) > 15.0
+    assert s.phase == "hide" and s.nav.goal is not None and math.dist(s.nav.goal, (2.0, 7.0)) > 15.0
     near_ = RobotState(P1, 0.2, Pose2(18.0, 11.0, 0.0), 0.5, 0.0, "pursue")
     s, _ = step(s, Inputs(odometry=(odo(0.2, 20.0, 11.0),), messages=(near_,)), 0.2)
-    assert s.phase == "flee" and s.goal is not None and s.goal[0] > 20.0
+    assert s.phase == "flee" and s.nav.goal is not None and s.nav.goal[0] > 20.0

@@ -23,9 +23,9 @@ from agent.config import (
     LaserConfig,
     load_config,
 )
-from agent.drivers import sick_lms
-from agent.drivers.ptz_camera import PtzCameraConfig, PtzModelName, SerialControlLine
-from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver, Units, Variant
+from agent.drivers.ptz_camera import PtzCameraConfig, PtzModelName
+from agent.drivers.ptz_lines import SerialControlLine
+from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.robot import (
     open_camera,
     open_laser,
@@ -33,7 +33,9 @@ from agent.robot import (
     sick_lms_config,
     with_driver_flags,
 )
-from agent.types import LaserScan, Pose2
+from agent.types import CameraFrame, LaserScan, Pose2
+from agent.wire import sick_lms
+from agent.wire.sick_lms import Units, Variant
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -127,7 +129,6 @@ def test_camera_table_becomes_the_ptz_camera_config(tmp_path: Path) -> None:
         serial_url="/dev/ttyUSB1",
         inverted_mount=True,
         command_interval_s=0.5,
-        max_range_m=6.0,
     )
     # a device index may be written as an integer; "aux"/"aux2" mean no host port
     cfg = load_config(write(tmp_path, "[camera]\nvideo = 2\ncontrol = 'aux2'\n"))
@@ -314,8 +315,8 @@ def _video_file(path: Path, n: int = 4) -> Path:
 
 @pytest.mark.timeout(30)
 def test_ptz_camera_opened_from_the_config_on_an_aux_port(tmp_path: Path) -> None:
-    """[camera] from a file: frames from the video source at the configured size, the field of
-    view of the file, and the model's control bytes on the AUX port the file names."""
+    """[camera] from a file: frames from the video source at the configured size, with the
+    field of view of the file, and the model's control bytes on the AUX port the file names."""
     video = _video_file(tmp_path / "cam.avi")
     text = (
         f"[camera]\nvideo = '{video}'\nmodel = 'vc-c4'\ncontrol = 'aux2'\n"
@@ -334,6 +335,15 @@ def test_ptz_camera_opened_from_the_config_on_an_aux_port(tmp_path: Path) -> Non
         assert conn.sent, "no control bytes sent"
         assert {aux for aux, _ in conn.sent} == {2}
         assert conn.sent[0][1][:3] == b"\xff\x30\x30"  # a VC-C4 frame, not VISCA
+        frames: list[CameraFrame] = []
+        while not frames and time.monotonic() < deadline:
+            frames = cam.poll()  # type: ignore[assignment]
+            time.sleep(0.02)
+        assert frames, "no frame from the video file"
+        f = frames[0]
+        assert isinstance(f, CameraFrame) and f.image.shape == (120, 160, 3)
+        assert f.optics == cam.camera  # type: ignore[attr-defined]
+        assert (f.pan_rad, f.tilt_rad, f.zoom) == (0.0, 0.0, 0.0)  # centred at start-up
     finally:
         if cam is not None:
             cam.close()

@@ -93,3 +93,43 @@ def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
             agent.kill()
         stop.set()
         emu.stop()
+
+
+class _ShiftedClock:
+    """A robot clock 1000 s ahead of the host's monotonic clock (stamps prove which clock)."""
+
+    def now(self) -> float:
+        return time.monotonic() + 1000.0
+
+
+@pytest.mark.timeout(60)
+def test_robot_drivers_stamp_on_the_clock_they_are_opened_on() -> None:
+    """open_drivers (what robot mode plugs into agent.wiring) builds the P2OS base and the
+    MobileSim laser on the one clock it is given, the runner's."""
+    from agent.robot import open_drivers, with_driver_flags
+
+    cfg = with_driver_flags(load_config(None), laser="mobilesim")
+    grid = load_map("corridor")
+    home = grid.pose("pursuer1")
+    assert home is not None
+    world = World(grid, [(P1, home)], cfg.sim, cfg.robot, np.random.default_rng(0))
+    lock = threading.Lock()
+    with P2osEmulator(WorldRobotPort(world, P1, lock)) as emu:
+        drivers = open_drivers(cfg, emu.url, False, _ShiftedClock())
+        try:
+            assert drivers.laser is not None and drivers.camera is None
+            deadline = time.monotonic() + 10.0
+            stamps: list[float] = []
+            scans: list[float] = []
+            while (len(stamps) < 3 or not scans) and time.monotonic() < deadline:
+                with lock:
+                    world.step()
+                    world.scan(P1)
+                stamps += [o.stamp_s for o in drivers.base.poll()]
+                scans += [s.stamp_s for s in drivers.laser.poll()]
+                time.sleep(0.1)
+            now = time.monotonic() + 1000.0
+            assert len(stamps) >= 3 and scans
+            assert all(now - 10.0 <= t <= now for t in stamps + scans)
+        finally:
+            drivers.close()

@@ -98,7 +98,7 @@ def detector_world(evader: Pose2, wall: bool = False) -> World:
 def test_detector_reports_bearing_and_range_in_view() -> None:
     """An evader 4 m ahead is detected with bearing ~0 and range ~4 m."""
     w = detector_world(Pose2(6.0, 3.0, 0.0))
-    ds = w.detections(P1)
+    ds = w.camera(P1)
     assert len(ds.detections) == 1
     d = ds.detections[0]
     assert d.bearing_rad == pytest.approx(0.0, abs=math.radians(4))
@@ -108,14 +108,14 @@ def test_detector_reports_bearing_and_range_in_view() -> None:
 def test_detector_respects_field_of_view_pan_and_range() -> None:
     """Outside the camera's 60° view nothing is seen, until the camera pans to it."""
     w = detector_world(Pose2(2.0, 5.0, 0.0))  # 90° to the left
-    assert w.detections(P1).detections == ()
+    assert w.camera(P1).detections == ()
     w.set_camera_pan(P1, math.radians(90))
-    assert len(w.detections(P1).detections) == 1
+    assert len(w.camera(P1).detections) == 1
     far = detector_world(Pose2(9.5, 3.0, 0.0))
     far.sim = SimConfig(camera_range_m=5.0)
-    assert far.detections(P1).detections == ()
+    assert far.camera(P1).detections == ()
 
 
 def test_detector_is_occluded_by_walls() -> None:
     """A wall between pursuer and evader hides it."""
-    assert detector_world(Pose2(7.0, 3.0, 0.0), wall=True).detections(P1).detections == ()
+    assert detector_world(Pose2(7.0, 3.0, 0.0), wall=True).camera(P1).detections == ()

@@ -13,30 +13,26 @@ import pytest
 from hypothesis import assume, given
 from hypothesis import strategies as st
 
-from agent.drivers.sick_lms import (
-    ACK,
-    MAX_LEN,
-    NAK,
+from agent.wire.sick_lms import (
     RANGE_MODES,
     Mode,
     Reply,
-    Telegram,
-    TelegramReader,
+    SickDecodeError,
     Units,
     Variant,
-    build_telegram,
-    crc16,
     decode_measurements,
     decode_status,
+    patch_config_block,
+)
+from agent.wire.sick_telegram import ACK, MAX_LEN, NAK, Telegram, TelegramReader, build_telegram, crc16
+from sim_agent.emulators.sick_lms_sensor_side import (
     default_config_block,
     encode_measurements,
     encode_power_up,
     encode_ranges,
     encode_reply,
     encode_status_data,
-    patch_config_block,
 )
-from agent.ports import ProtocolError
 
 
 def sick_vectors(shared_dir: Path) -> list[dict[str, Any]]:
@@ -418,18 +414,18 @@ def test_dazzle_and_no_return_flags() -> None:
     ],
 )
 def test_malformed_measurements_raise_protocol_error(data: bytes, match: str) -> None:
-    with pytest.raises(ProtocolError, match=match):
+    with pytest.raises(SickDecodeError, match=match):
         decode_measurements(Telegram(0x80, Reply.VALUES, data, 0x10))
 
 
 def test_decode_rejects_other_telegrams_and_wrong_variant() -> None:
-    with pytest.raises(ProtocolError):
+    with pytest.raises(SickDecodeError):
         decode_measurements(Telegram(0x80, Reply.MODE, b"\x00", 0x10))
     words = encode_ranges(np.ones(181), Units.MM)
     tel = only(TelegramReader().feed(encode_measurements(words, Units.MM)))
-    with pytest.raises(ProtocolError, match="181 values"):
+    with pytest.raises(SickDecodeError, match="181 values"):
         decode_measurements(tel, variant=Variant(180, 50))
-    with pytest.raises(ProtocolError, match="0x3F"):
+    with pytest.raises(SickDecodeError, match="0x3F"):
         decode_measurements(tel, measuring_mode=0x3F)
 
 
@@ -448,7 +444,7 @@ def test_status_round_trip() -> None:
     status = decode_status(tel)
     assert (status.operating_mode, status.fov_deg, status.resolution_cdeg) == (0x24, 100, 25)
     assert (status.units, status.address, status.software_version) == (1, 3, "V02.10")
-    with pytest.raises(ProtocolError):
+    with pytest.raises(SickDecodeError):
         decode_status(Telegram(0x80, Reply.STATUS, b"\x00" * 10, 0x10))
 
 
@@ -457,7 +453,7 @@ def test_patch_config_block() -> None:
     patched = patch_config_block(block, 0x00, Units.MM)
     assert len(patched) == 34 and patched[6] == 1 and patched[5] == 0
     assert patched[:5] == block[:5] and patched[7:] == block[7:]
-    with pytest.raises(ProtocolError):
+    with pytest.raises(SickDecodeError):
         patch_config_block(b"\x00" * 3, 0, Units.MM)
 
 

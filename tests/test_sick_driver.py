@@ -17,23 +17,7 @@ import numpy as np
 import pytest
 import serial
 
-from agent.drivers.sick_lms import (
-    ACK,
-    NAK,
-    Command,
-    Mode,
-    Reply,
-    SickLmsConfig,
-    SickLmsDriver,
-    TelegramReader,
-    Units,
-    Variant,
-    decode_measurements,
-    decode_status,
-    encode_reply,
-    open_port,
-    wire_time_s,
-)
+from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver, open_port
 from agent.ports import (
     DeviceNotFound,
     DriverError,
@@ -42,7 +26,19 @@ from agent.ports import (
     ProtocolError,
 )
 from agent.types import BeamFlag, LaserScan, Odometry, Pose2
+from agent.wire.sick_lms import (
+    Command,
+    Mode,
+    Reply,
+    Units,
+    Variant,
+    decode_measurements,
+    decode_status,
+    wire_time_s,
+)
+from agent.wire.sick_telegram import ACK, NAK, TelegramReader
 from sim_agent.emulators.sick_lms import SickLmsEmulator, scan_period_s
+from sim_agent.emulators.sick_lms_sensor_side import encode_reply
 
 pytestmark = pytest.mark.timeout(30)
 

@@ -20,7 +20,8 @@ import zenoh
 from agent.protocol import keys
 from agent.protocol import messages as wire
 from agent.protocol.messages import RobotState
-from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+from agent.transport.session import make_zenoh_config
+from agent.transport.zenoh_bus import ZenohBus
 from agent.types import RobotId, Role
 
 P1, P2 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2)
@@ -29,7 +30,8 @@ ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 CHILD_BUS = """
 import sys, time, zenoh
-from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+from agent.transport.session import make_zenoh_config
+from agent.transport.zenoh_bus import ZenohBus
 from agent.protocol.messages import RobotState
 from agent.types import Pose2, Role, RobotId
 conf = make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True)

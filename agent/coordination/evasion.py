@@ -28,8 +28,8 @@ from numpy.typing import NDArray
 
 from agent.estimation import belief as bel
 from agent.estimation.belief import BeliefGrid
+from agent.types import Point
 
-Point = tuple[float, float]
 FLEE_MARGIN_M = 1.0
 
 

@@ -24,8 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.estimation.belief import BeliefGrid
-
-Point = tuple[float, float]
+from agent.types import Point
 
 ESCAPE_MARGIN_M = 1.0  # the evader reaches E at least this much (evader path length) earlier
 ROUTE_SLACK_M = 0.6  # route cells: on a shortest evader->E path within this slack

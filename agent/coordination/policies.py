@@ -67,9 +67,7 @@ from agent.coordination.pursuit import capture_point, circle_slots
 from agent.coordination.search import search_modes
 from agent.estimation import belief as bel
 from agent.estimation.belief import BeliefGrid
-from agent.types import RobotId
-
-Point = tuple[float, float]
+from agent.types import Point, RobotId
 
 LOCAL_WINDOW_M = 2.0
 CAPTURE_AIM = 0.5

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-Point = tuple[float, float]
+from agent.types import Point
 
 
 def capture_point(evader: Point, pursuer: Point, radius_m: float) -> Point:

@@ -40,7 +40,8 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from agent.maps.grid import OccupancyGrid
-from agent.navigation.follow import PlanningGrid, Point
+from agent.maps.planning import PlanningGrid
+from agent.types import Point
 
 CELL_M = 0.4
 PERSISTENCE_S = 2.5
@@ -80,7 +81,7 @@ class BeliefGrid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.node_of_cell.shape  # type: ignore[return-value]
+        return self.node_of_cell.shape
 
     @property
     def n_nodes(self) -> int:
@@ -282,6 +283,30 @@ def observe_detection(
     return _normalised(bg, out)
 
 
+def observe_bearing(
+    bg: BeliefGrid,
+    p: NDArray[np.float64],
+    seen: NDArray[np.int64],
+    observer: Point,
+    bearing_rad: float,
+    sigma_bearing_rad: float,
+) -> NDArray[np.float64]:
+    """Bayes update for a bearing-only detection (the camera saw the marker, the laser gave no
+    range; ours): the seen cells (``seen``, the frame's footprint) are weighted by a Gaussian
+    in bearing around ``bearing_rad`` (team frame), its sigma widened by the angle a cell
+    subtends, and every cell keeps the false-alarm floor. Never a miss: cells off the bearing
+    lose mass only relative to those on it."""
+    like = np.full(bg.n_nodes, FALSE_ALARM_FLOOR)
+    if len(seen):
+        dx = bg.node_x_m[seen] - observer[0]
+        dy = bg.node_y_m[seen] - observer[1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-6)
+        err = (np.arctan2(dy, dx) - bearing_rad + math.pi) % (2.0 * math.pi) - math.pi
+        s2 = sigma_bearing_rad**2 + (0.5 * bg.resolution_m / dist) ** 2
+        like[seen] += np.exp(-0.5 * err * err / s2)
+    return _normalised(bg, p * like)
+
+
 def _normalised(bg: BeliefGrid, p: NDArray[np.float64]) -> NDArray[np.float64]:
     total = float(p.sum())
     if not total > 0.0 or not math.isfinite(total):
@@ -291,8 +316,10 @@ def _normalised(bg: BeliefGrid, p: NDArray[np.float64]) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, slots=True)
 class Frame:
-    """One camera frame's evidence as the belief needs it (from an EvaderReport); ``seen``
-    is its footprint when already cast (cell indices), else :func:`fold` casts it."""
+    """One camera frame's evidence as the belief needs it (from an EvaderReport): a detection
+    at ``position``, a bearing-only detection along ``bearing_rad`` (team frame), or nothing
+    seen; ``seen`` is its footprint when already cast (cell indices), else :func:`fold`
+    casts it."""
 
     stamp_s: float
     observer: tuple[float, float, float]
@@ -302,6 +329,8 @@ class Frame:
     position: Point | None = None
     covariance: tuple[float, float, float, float] | None = None
     seen: NDArray[np.int64] | None = None
+    bearing_rad: float | None = None
+    sigma_bearing_rad: float = 0.0
 
 
 def fold(bg: BeliefGrid, belief: Belief, frames: list[Frame]) -> Belief:
@@ -322,7 +351,11 @@ def fold(bg: BeliefGrid, belief: Belief, frames: list[Frame]) -> Belief:
                 vel = _velocity(vel, det_at, det_s, f.position, f.stamp_s)
                 det_s, det_at = f.stamp_s, f.position
         else:
-            p = observe_empty(bg, p, f.seen if f.seen is not None else frame_footprint(bg, f))
+            seen = f.seen if f.seen is not None else frame_footprint(bg, f)
+            if f.bearing_rad is not None:
+                p = observe_bearing(bg, p, seen, f.observer[:2], f.bearing_rad, f.sigma_bearing_rad)
+            else:
+                p = observe_empty(bg, p, seen)
     return Belief(_frozen(np.array(p)), stamp, det_s, det_at, vel)
 
 

@@ -22,8 +22,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from agent.estimation.fastslam import SlamConfig, SlamState, init_slam, mean_pose, slam_update
+from agent.estimation.fastslam import init_slam, mean_pose, slam_update
 from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid, integrate_scan
+from agent.estimation.slam_types import SlamConfig, SlamState
 from agent.types import BeamFlag, LaserScan, Odometry, Pose2
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.estimation.fastslam import compose, wrap
+from agent.estimation.slam_geometry import compose, wrap
 
 
 @dataclass(frozen=True, slots=True)

@@ -39,9 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.types import Pose2, RobotId, wrap_angle
-
-Point = tuple[float, float]
+from agent.types import Point, Pose2, RobotId, wrap_angle
 
 RHO_DEADBAND_M = 0.15
 HORIZON_S = 2.5

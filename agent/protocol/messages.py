@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from agent.types import Pose2, RobotId
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: EvaderReport footprints in metres (no cell indices), bearing-only sightings
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_MAP_CELLS = 4096 * 4096  # a 200 m square at 5 cm; bounds the decompressed size
 
@@ -54,9 +54,11 @@ class EvaderReport:
 
     Non-detections matter too (they clear belief), so ``position`` is None when the evader was
     not seen; ``observer`` and the camera's ``fov_rad``/``range_m``/``pan_rad`` describe the
-    footprint that was looked at. ``seen`` optionally carries that footprint already cast on
-    the belief cells (little-endian uint32 cell indices) of the grid whose fingerprint is
-    ``cells_id``, so teammates with the same grid need not cast it again (0: not included).
+    footprint that was looked at, in metres and radians: each receiver casts it on its own
+    belief cells (grids differ between robots once maps are built, so no cell indices cross
+    the wire). A detection without a range (the laser did not see the marker's body) is
+    bearing-only: ``position`` None, ``bearing_rad`` the team-frame bearing from the observer
+    with its standard deviation ``sigma_bearing_rad``.
     """
 
     sender: RobotId
@@ -67,8 +69,8 @@ class EvaderReport:
     pan_rad: float = 0.0
     fov_rad: float = math.radians(60.0)
     range_m: float = 8.0
-    seen: bytes = b""
-    cells_id: int = 0
+    bearing_rad: float | None = None
+    sigma_bearing_rad: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,8 +143,7 @@ def encode(msg: Message, game: str) -> bytes:
             "pos": list(msg.position) if msg.position is not None else None,
             "cov": list(msg.covariance) if msg.covariance is not None else None,
             "cam": [msg.pan_rad, msg.fov_rad, msg.range_m],
-            "seen": msg.seen,
-            "cells": msg.cells_id,
+            "bearing": [msg.bearing_rad, msg.sigma_bearing_rad] if msg.bearing_rad is not None else None,
             "frame": "team",
         }
     elif isinstance(msg, MapUpdate):
@@ -225,13 +226,12 @@ def decode(payload: bytes, game: str) -> Message:
         pos = _vec(d, "pos", 2, optional=True)
         cov = _vec(d, "cov", 4, optional=True)
         pan, fov, rng = _vec(d, "cam", 3)  # type: ignore[misc]
-        seen = d.get("seen", b"")
-        if not isinstance(seen, bytes) or len(seen) % 4:
-            raise MessageError("field 'seen' must be bytes of uint32 cell indices")
-        cells = d.get("cells", 0)
-        if isinstance(cells, bool) or not isinstance(cells, int) or not 0 <= cells < 1 << 32:
-            raise MessageError(f"field 'cells' must be a 32-bit grid fingerprint, got {cells!r}")
-        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, seen, cells)  # type: ignore[arg-type]
+        bearing = _vec(d, "bearing", 2, optional=True)
+        b: float | None = None
+        sb = 0.0
+        if bearing is not None:
+            b, sb = bearing
+        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, b, sb)  # type: ignore[arg-type]
     if kind == "game_over":
         reason = d.get("reason")
         if reason not in _REASONS:

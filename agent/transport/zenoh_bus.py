@@ -5,24 +5,24 @@ reports under its own key and subscribes to everyone's; game-wide events go to
 ``pe/<game>/events``. Each robot holds a liveliness token ``pe/<game>/alive/<role>/<id>``;
 when a token disappears (process died, link lost for longer than the lease) the others get a
 ``lost`` input. Zenoh callbacks only decode and enqueue into bounded queues; malformed or
-foreign messages are counted and dropped, never raised.
+foreign messages are counted and dropped, never raised. Sessions are opened from the command
+line's flags in :mod:`agent.transport.session`.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
+from agent.ports import Inbox
 from agent.protocol import keys
 from agent.protocol import messages as wire
 from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
-from agent.runtime import Inbox
 from agent.types import RobotId
 
 log = logging.getLogger(__name__)
@@ -30,42 +30,8 @@ log = logging.getLogger(__name__)
 QUEUE_LEN = 1024
 
 
-def make_zenoh_config(
-    table: dict[str, Any] | None = None,
-    *,
-    mode: str | None = None,
-    connect: Sequence[str] = (),
-    listen: Sequence[str] = (),
-    no_multicast_scouting: bool = False,
-    cfg: Sequence[str] = (),
-    config_file: str | None = None,
-) -> zenoh.Config:
-    """Build a Zenoh config the way the zenoh examples do from their CLI flags.
-
-    ``table`` is the ``[zenoh]`` TOML table (config path -> JSON value); ``cfg`` items are
-    ``KEY:VALUE`` strings with a JSON5 value, applied last.
-    """
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    for key, value in (table or {}).items():
-        conf.insert_json5(key, json.dumps(value))
-    if mode:
-        conf.insert_json5("mode", json.dumps(mode))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if no_multicast_scouting:
-        conf.insert_json5("scouting/multicast/enabled", "false")
-    for item in cfg:
-        key, sep, value = item.partition(":")
-        if not sep:
-            raise ValueError(f"--cfg expects KEY:VALUE, got {item!r}")
-        conf.insert_json5(key, value)
-    return conf
-
-
 class ZenohBus:
-    """The runner's :class:`agent.runtime.Bus` over a Zenoh session (owned by the bus)."""
+    """The runner's :class:`agent.ports.Bus` over a Zenoh session (owned by the bus)."""
 
     def __init__(self, session: zenoh.Session, game: str, me: RobotId) -> None:
         self.session, self.game, self.me = session, game, me

@@ -34,17 +34,27 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agent.config import load_config
-from agent.estimation.marker_detection import CameraModel, MarkerDetector, detection_to_map
+from agent.core.perceive import Perception
+from agent.estimation.perception.detector import MarkerDetector, detection_to_map
 from agent.maps.grid import OccupancyGrid
 from agent.maps.loader import BUILTIN_MAPS, load_map
 from agent.maps.regions import largest_interior_component, traversable
-from agent.types import Detection, DetectionSet, LaserScan, Pose2, RobotId, wrap_angle
+from agent.types import (
+    CameraFrame,
+    CameraModel,
+    Detection,
+    DetectionSet,
+    LaserScan,
+    Pose2,
+    RobotId,
+    wrap_angle,
+)
 from sim_agent.run.lockstep import LockstepGame, Progress
 from sim_agent.world.camera_render import (
     Distractor,
@@ -279,31 +289,24 @@ class Frame:
     detect_cpu_s: float
 
 
-class TimedDetector(MarkerDetector):
-    """A sim camera's detector that times each frame and hands it to ``on_frame``.
+class TimedPerception:
+    """A pursuer's perception stage that times each frame's detection and hands it to
+    ``on_frame``.
 
-    ``on_frame`` runs inside the camera's poll, so the world is still in the state the frame
-    was rendered from; the detections returned are unchanged, and so is the game.
+    The agent detects in its tick, right after the world rendered the frame in the same
+    lock-step cycle, so the world is still in the state the frame was rendered from; the
+    detections returned are unchanged, and so is the game.
     """
 
-    def __init__(self, inner: MarkerDetector, on_frame: Callable[[Frame], None]) -> None:
-        super().__init__(inner.camera, inner.config)
+    def __init__(self, inner: Perception, on_frame: Callable[[Frame], None]) -> None:
+        self.inner = inner
         self.on_frame = on_frame
 
-    def detect(
-        self,
-        bgr: NDArray[np.uint8],
-        pan_rad: float,
-        zoom: float = 0.0,
-        scan: LaserScan | None = None,
-        stamp_s: float = 0.0,
-        max_range_m: float = 8.0,
-        tilt_rad: float = 0.0,
-    ) -> DetectionSet:
+    def detect(self, frame: CameraFrame, scan: LaserScan | None) -> DetectionSet:
         t0, c0 = time.perf_counter(), time.process_time()
-        dset = super().detect(bgr, pan_rad, zoom, scan, stamp_s, max_range_m, tilt_rad)
+        dset = self.inner.detect(frame, scan)
         t1, c1 = time.perf_counter(), time.process_time()
-        self.on_frame(Frame(pan_rad, tilt_rad, zoom, dset, t1 - t0, c1 - c0))
+        self.on_frame(Frame(frame.pan_rad, frame.tilt_rad, frame.zoom, dset, t1 - t0, c1 - c0))
         return dset
 
 
@@ -349,7 +352,10 @@ def play_game(seed: int, args: argparse.Namespace, scoring: Scoring) -> GameRun:
         return on_frame
 
     for rid, sim_cam in cams.cameras.items():
-        sim_cam.detector = TimedDetector(sim_cam.detector, scorer(rid, sim_cam.detector.camera))
+        runner = game.runners[rid]
+        ctx = runner.state.ctx
+        timed = TimedPerception(ctx.perception, scorer(rid, sim_cam.config.camera))
+        runner.state = replace(runner.state, ctx=replace(ctx, perception=timed))
 
     def progress(p: Progress) -> None:  # an in-place line on a terminal
         print(f"\r  seed {seed}: t = {p.sim_time_s:5.1f} s, {len(outcomes)} frames",
@@ -359,7 +365,7 @@ def play_game(seed: int, args: argparse.Namespace, scoring: Scoring) -> GameRun:
     result = game.run(progress if sys.stderr.isatty() else None)
     if sys.stderr.isatty():
         print("\r\033[K", end="", file=sys.stderr)
-    camera = next(iter(cams.cameras.values())).detector.camera
+    camera = next(iter(cams.cameras.values())).config.camera
     wall_s = time.perf_counter() - t0
     return GameRun(seed, result.capture_time_s, result.sim_time_s, wall_s, camera, outcomes)
 

@@ -25,19 +25,12 @@ from typing import Final
 
 import numpy as np
 
-from agent.drivers.sick_lms import (
-    BAUD_MODES,
-    SickLmsConfig,
-    SickLmsDriver,
-    TelegramReader,
-    Units,
-    Variant,
-    decode_measurements,
-    encode_measurements,
-    encode_ranges,
-)
+from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.types import LaserScan, Odometry, Pose2
+from agent.wire.sick_lms import BAUD_MODES, Units, Variant, decode_measurements
+from agent.wire.sick_telegram import TelegramReader
 from sim_agent.emulators.sick_lms import SickLmsEmulator, scan_period_s
+from sim_agent.emulators.sick_lms_sensor_side import encode_measurements, encode_ranges
 
 VARIANT = Variant(180, 50)
 

@@ -36,20 +36,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from agent.drivers.p2os import (
-    SIP_TYPES,
-    Cmd,
-    P2osBase,
-    P2osConfig,
-    PacketReader,
-    PacketType,
-    Sip,
-    build_packet,
-    decode_sip,
-    encode_sip,
-)
+from agent.drivers.p2os import P2osBase
+from agent.drivers.p2os_link import P2osConfig
 from agent.types import LaserScan, Odometry, Pose2
+from agent.wire.p2os import SIP_TYPES, Cmd, PacketReader, PacketType, build_packet
+from agent.wire.p2os_sip import Sip, decode_sip
 from sim_agent.emulators.p2os import P2osEmulator
+from sim_agent.emulators.p2os_robot_side import encode_sip
 
 CHUNKS = (8, 64, 4096)
 """Read sizes in bytes for the decode benchmark."""

@@ -2,8 +2,9 @@
 
 Prints, for the default game (2 pursuers, 1 evader, built-in corridor map):
   * lock-step real-time factor (simulated s per wall s, one process, one core) and agent step
-    time, median and p99 (the pure core only, over every tick of every agent), with ground-truth
-    poses (the coordination alone) and with every robot running SLAM;
+    time, median and p99 (the pure core only, over the last ``agent.runtime.STEP_WINDOW`` ticks
+    of every agent: all of them in this game) and max (every tick), with ground-truth poses (the
+    coordination alone) and with every robot running SLAM;
   * one-way message latency between two agent processes over Zenoh on loopback;
   * peak RSS of one agent process in a multi-process game, without Rerun;
   * capture rate and median capture time over N seeds (lock-step, on both cores).
@@ -30,7 +31,8 @@ from sim_agent.run.lockstep import LockstepGame
 
 PING = """
 import sys, time, zenoh
-from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+from agent.transport.session import make_zenoh_config
+from agent.transport.zenoh_bus import ZenohBus
 from agent.protocol.messages import RobotState
 from agent.types import Role, RobotId
 conf = make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True)
@@ -52,13 +54,17 @@ def _game(seed: int, max_time_s: float = 300.0, localization: str = "truth") -> 
     t0 = time.perf_counter()
     result = asdict(game.run())
     result["wall_s"] = time.perf_counter() - t0
-    result["steps_s"] = [t for r in game.runners.values() for t in r.step_times_s]
+    times = [r.step_times for r in game.runners.values()]
+    result["steps_s"] = [t for st in times for t in st.recent_s]
+    result["steps_count"] = sum(st.count for st in times)
+    result["steps_max_s"] = max((st.max_s for st in times), default=0.0)
     return result
 
 
 def lockstep_speed(seed: int, localization: str) -> None:
     r = _game(seed, localization=localization)
     steps = np.asarray(r["steps_s"]) * 1e3
+    max_ms = float(r["steps_max_s"]) * 1e3  # type: ignore[arg-type]
     rtf = float(r["sim_time_s"]) / float(r["wall_s"])  # type: ignore[arg-type]
     print(
         f"lock-step default game (seed {seed}, localization {localization}): {r['sim_time_s']:.1f} sim s "
@@ -66,8 +72,8 @@ def lockstep_speed(seed: int, localization: str) -> None:
         + (" (target >= 50x)" if localization == "truth" else "")
     )
     print(
-        f"  agent step time over {len(steps)} ticks: median {np.median(steps):.3f} ms, "
-        f"p99 {np.percentile(steps, 99):.3f} ms, max {steps.max():.2f} ms (target p99 <= 10 ms)"
+        f"  agent step time over {r['steps_count']} ticks: median {np.median(steps):.3f} ms, "
+        f"p99 {np.percentile(steps, 99):.3f} ms, max {max_ms:.2f} ms (target p99 <= 10 ms)"
     )
 
 
@@ -75,7 +81,8 @@ def message_latency(n: int) -> None:
     import zenoh
 
     from agent.protocol.messages import RobotState
-    from agent.transport.zenoh_bus import ZenohBus, make_zenoh_config
+    from agent.transport.session import make_zenoh_config
+    from agent.transport.zenoh_bus import ZenohBus
     from agent.types import Pose2, RobotId, Role
 
     with socket.socket() as s:

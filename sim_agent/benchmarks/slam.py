@@ -33,14 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.estimation.carmen import CarmenLaser, read_carmen
-from agent.estimation.fastslam import (
-    SlamConfig,
-    SlamState,
-    best_trajectory,
-    compose,
-    init_slam,
-    slam_update,
-)
+from agent.estimation.fastslam import best_trajectory, init_slam, slam_update
 from agent.estimation.occupancy import build_grid, grid_image, to_occupancy_grid
 from agent.estimation.slam_eval import (
     RelationsScore,
@@ -49,6 +42,8 @@ from agent.estimation.slam_eval import (
     relations_error,
     relative,
 )
+from agent.estimation.slam_geometry import compose
+from agent.estimation.slam_types import SlamConfig, SlamState
 from agent.maps.ros import save_ros_map
 from agent.types import Pose2
 

@@ -32,10 +32,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.config import Config, SimConfig, load_config
-from agent.estimation.fastslam import SlamConfig
 from agent.estimation.localization import AGENT_SLAM, localize, start_localizer
+from agent.estimation.slam_types import SlamConfig
 from agent.maps.loader import BUILTIN_MAPS, load_map
-from agent.navigation.follow import FollowerConfig, build_planning_grid, carrot_index, drive_to
+from agent.maps.planning import build_planning_grid
+from agent.navigation.follow import FollowerConfig, carrot_index, drive_to
 from agent.types import Pose2, RobotId, Role
 from sim_agent.run.lockstep import LockstepGame
 from sim_agent.world import scenario

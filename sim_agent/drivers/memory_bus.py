@@ -7,9 +7,9 @@ path as Zenoh.
 
 from __future__ import annotations
 
+from agent.ports import Inbox
 from agent.protocol import messages as wire
 from agent.protocol.messages import Message
-from agent.runtime import Inbox
 from agent.types import RobotId
 
 

@@ -1,7 +1,8 @@
 """The simulation-only wire format between the world process and a robot's simulated drivers.
 
 World -> robot, every 100 ms: a msgpack map with odometry (and ground truth), the robot's
-start pose, a laser scan and camera detections on the cycles they are produced, and the URLs
+start pose, a laser scan and the camera's output on the cycles they are produced (the oracle
+detector's detection set, or a rendered image as lossless PNG), and the URLs
 of the hardware emulators serving this robot (``ports``: ``base``, ``laser``) when the game
 runs the real drivers.
 Robot -> world: velocity commands and camera pan. Versioned and validated like team messages.
@@ -13,12 +14,22 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import msgpack
 import numpy as np
 
-from agent.types import Detection, DetectionSet, LaserScan, Odometry, Pose2, readonly
+from agent.types import (
+    CameraFrame,
+    CameraModel,
+    Detection,
+    DetectionSet,
+    LaserScan,
+    Odometry,
+    Pose2,
+    readonly,
+)
 
-FRAME_VERSION = 1
+FRAME_VERSION = 2  # 2: camera images (PNG) besides detection sets
 
 
 class FrameError(ValueError):
@@ -33,7 +44,7 @@ class SensorFrame:
     start: Pose2
     odometry: Odometry
     scan: LaserScan | None
-    detections: DetectionSet | None
+    camera: CameraFrame | DetectionSet | None
     ports: dict[str, str] = field(default_factory=dict)
 
 
@@ -51,6 +62,7 @@ def encode_frame(f: SensorFrame) -> bytes:
         "truth": _pose(o.truth) if o.truth else None,
         "scan": None,
         "det": None,
+        "img": None,
         "ports": f.ports,
     }
     if f.scan is not None:
@@ -65,8 +77,10 @@ def encode_frame(f: SensorFrame) -> bytes:
                 s.flags if s.flags is not None else np.zeros(len(s.ranges_m)), dtype=np.uint8
             ).tobytes(),
         }
-    if f.detections is not None:
-        ds = f.detections
+    if isinstance(f.camera, CameraFrame):
+        d["img"] = _encode_image(f.camera)
+    elif f.camera is not None:
+        ds = f.camera
         d["det"] = {
             "t": ds.stamp_s,
             "pan": ds.camera_pan_rad,
@@ -122,6 +136,9 @@ def decode_frame(payload: bytes) -> SensorFrame:
                 for b, r, c, sb, sr in e["items"]
             )
             det = DetectionSet(float(e["t"]), items, float(e["pan"]), float(e["fov"]), float(e["max"]))
+        camera: CameraFrame | DetectionSet | None = det
+        if d.get("img") is not None:
+            camera = _decode_image(d["img"])
         start = Pose2(*map(float, d["start"]))
         ports = {str(k): str(v) for k, v in d.get("ports", {}).items()}
     except FrameError:
@@ -130,7 +147,34 @@ def decode_frame(payload: bytes) -> SensorFrame:
         raise FrameError(f"malformed sensor frame: {exc}") from exc
     if not all(math.isfinite(q) for q in (odom.pose.x_m, odom.pose.y_m, odom.pose.theta_rad)):
         raise FrameError("non-finite odometry")
-    return SensorFrame(float(d["t"]), start, odom, scan, det, ports)
+    return SensorFrame(float(d["t"]), start, odom, scan, camera, ports)
+
+
+def _encode_image(f: CameraFrame) -> dict[str, Any]:
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(f.image))
+    if not ok:
+        raise FrameError("camera image could not be encoded")
+    o = f.optics
+    return {
+        "t": f.stamp_s,
+        "ptz": [f.pan_rad, f.tilt_rad, f.zoom],
+        "optics": [o.width_px, o.height_px, o.hfov_wide_rad, o.zoom_ratio, *_pose(o.mount), o.height_m],
+        "png": png.tobytes(),
+    }
+
+
+def _decode_image(e: dict[str, Any]) -> CameraFrame:
+    image = cv2.imdecode(np.frombuffer(e["png"], dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FrameError("camera image is not a PNG")
+    w, h, hfov, ratio, mx, my, mth, height = e["optics"]
+    mount = Pose2(float(mx), float(my), float(mth))
+    optics = CameraModel(int(w), int(h), float(hfov), float(ratio), mount, float(height))
+    if image.shape[:2] != (optics.height_px, optics.width_px):
+        raise FrameError("camera image size differs from its optics")
+    image.flags.writeable = False
+    pan, tilt, zoom = (float(x) for x in e["ptz"])
+    return CameraFrame(float(e["t"]), image, optics, pan, tilt, zoom)
 
 
 def encode_command(

@@ -12,7 +12,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from agent.types import DetectionSet, LaserScan, Odometry
+from agent.types import CameraFrame, DetectionSet, LaserScan, Odometry
 
 QUEUE_LEN = 32
 
@@ -25,7 +25,7 @@ class RobotIO:
     send_pan: Callable[[float], None]
     odometry: deque[Odometry] = field(default_factory=lambda: deque(maxlen=QUEUE_LEN))
     scans: deque[LaserScan] = field(default_factory=lambda: deque(maxlen=QUEUE_LEN))
-    detections: deque[DetectionSet] = field(default_factory=lambda: deque(maxlen=QUEUE_LEN))
+    camera: deque[CameraFrame | DetectionSet] = field(default_factory=lambda: deque(maxlen=QUEUE_LEN))
     fault: str | None = None
 
 
@@ -77,7 +77,8 @@ class SimLaser:
 
 
 class SimCamera:
-    """``CameraDriver`` on a simulated robot (the world's detector model)."""
+    """``CameraDriver`` on a simulated robot: rendered frames, or the world's detector model's
+    detection sets."""
 
     def __init__(self, io: RobotIO) -> None:
         self.io = io
@@ -89,8 +90,8 @@ class SimCamera:
     def point(self, pan_rad: float, tilt_rad: float, zoom: float) -> None:
         self.io.send_pan(pan_rad)
 
-    def poll(self) -> list[DetectionSet]:
-        return _drain(self.io.detections)
+    def poll(self) -> list[CameraFrame | DetectionSet]:
+        return _drain(self.io.camera)
 
     def close(self) -> None:
         return None

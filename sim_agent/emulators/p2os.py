@@ -34,18 +34,11 @@ from dataclasses import dataclass, field
 from types import MappingProxyType, TracebackType
 from typing import Literal
 
-import numpy as np
-
-from agent.drivers.p2os import (
-    MAX_PAYLOAD,
-    P2DX,
-    Cmd,
+from agent.types import Pose2
+from agent.wire.p2os import MAX_PAYLOAD, P2DX, Cmd, PacketReader, RobotParams, build_packet
+from sim_agent.emulators.p2os_readings import MOVING_EPS, laser_ranges_mm, simstat_reading, sip_reading
+from sim_agent.emulators.p2os_robot_side import (
     Command,
-    PacketReader,
-    RobotParams,
-    SimStat,
-    Sip,
-    build_packet,
     decode_command,
     encode_config,
     encode_seraux,
@@ -55,16 +48,12 @@ from agent.drivers.p2os import (
     encode_sync2,
     vel2_units,
 )
-from agent.types import LaserScan, Odometry, Pose2
 from sim_agent.emulators.robot_port import SimRobotPort
 
 log = logging.getLogger(__name__)
 
-NO_RETURN_MM = 32767
-"""What MobileSim's laser reports for a beam that hits nothing (its range_max)."""
 _ESTOP_ALT = 57
 """MobileSim also treats command 57 as ESTOP."""
-_MOVING_EPS = 1e-3
 
 
 @dataclass(frozen=True, slots=True)
@@ -522,7 +511,7 @@ class P2osEmulator:
                 return
             if s.estop:
                 odo = self._robot.latest_odometry()
-                if abs(odo.v_mps) > _MOVING_EPS or abs(odo.w_radps) > _MOVING_EPS:
+                if abs(odo.v_mps) > MOVING_EPS or abs(odo.w_radps) > MOVING_EPS:
                     return
                 s.estop = False
         s.v_mps = max(-self._max_v, min(self._max_v, v_mps))
@@ -547,7 +536,10 @@ class P2osEmulator:
         s = self._s
         odo = self._robot.latest_odometry()
         rel = s.origin.inverse().compose(odo.pose)
-        out = [build_packet(encode_sip(self._sip(odo, rel)))]
+        sip = sip_reading(
+            odo, rel, self._params, motors=s.motors, sonar=s.sonar, digout=s.digout, battery_dv=s.battery_dv
+        )
+        out = [build_packet(encode_sip(sip))]
         if s.laser_mode:
             scan = self._robot.latest_scan()
             if scan is not None and scan.stamp_s != s.last_scan_stamp_s:
@@ -560,84 +552,14 @@ class P2osEmulator:
                 out += [
                     build_packet(p)
                     for p in encode_sim_laser(
-                        self._laser_ranges_mm(scan), extended=s.laser_mode == 2, pose_mm_deg=pose
+                        laser_ranges_mm(scan, s.laser_start_deg, s.laser_end_deg, s.laser_res_deg),
+                        extended=s.laser_mode == 2,
+                        pose_mm_deg=pose,
                     )
                 ]
         if s.simstat_mode == 2 or s.simstat_once:
             s.simstat_once = False
-            out.append(build_packet(encode_simstat(self._simstat(now))))
+            stat = simstat_reading(self._robot.truth(), self._period_s, now, s.last_cycle_s)
+            out.append(build_packet(encode_simstat(stat)))
         s.last_cycle_s = now
         self._send(b"".join(out))
-
-    def _sip(self, odo: Odometry, rel: Pose2) -> Sip:
-        s = self._s
-        p = self._params
-        half_diff_mmps = odo.w_radps / p.diff_conv_rad_per_mm
-        v_mmps = odo.v_mps * 1000.0
-        battery_dv = s.battery_dv
-        if battery_dv is None:
-            battery_dv = 130 if odo.battery_v is None else round(odo.battery_v * 10.0)
-        battery_dv = max(0, min(255, battery_dv))
-        moving = abs(odo.v_mps) > _MOVING_EPS or abs(odo.w_radps) > _MOVING_EPS
-        return Sip(
-            packet_type=0x33 if moving else 0x32,
-            x_raw=round(rel.x_m * 1000.0 / p.dist_conv_mm),
-            y_raw=round(rel.y_m * 1000.0 / p.dist_conv_mm),
-            theta_raw=round(rel.theta_rad / p.angle_conv_rad),
-            left_raw=_int16((v_mmps - half_diff_mmps) / p.vel_conv_mmps),
-            right_raw=_int16((v_mmps + half_diff_mmps) / p.vel_conv_mmps),
-            battery_dv=battery_dv,
-            stall_bumpers=0x0101 if odo.stalled else 0,
-            flags=int(s.motors) | (0x1E if s.sonar else 0),
-            grip_state=0,
-            anport=0,
-            analog_raw=0,
-            digin=0xFF,
-            digout=s.digout,
-            battery_x10=battery_dv,
-            charge_state=0,
-            rot_vel_x10=_int16(math.degrees(odo.w_radps) * 10.0),
-            fault_flags=0,
-            lat_vel_raw=0,
-            temperature_c=-127,
-            state_of_charge=0,
-            params=p,
-        )
-
-    def _laser_ranges_mm(self, scan: LaserScan) -> list[int]:
-        """Resample the robot's scan onto the client's requested beams (Stage is symmetric)."""
-        s = self._s
-        fov = abs(s.laser_end_deg - s.laser_start_deg)
-        count = math.ceil(fov / s.laser_res_deg - 1e-9) + 1
-        bearings = np.radians(-fov / 2.0 + s.laser_res_deg * np.arange(count))
-        out = np.full(count, NO_RETURN_MM, dtype=np.int64)
-        n = len(scan.ranges_m)
-        if n == 0 or scan.angle_increment_rad == 0.0:
-            return out.tolist()
-        idx = np.rint((bearings - scan.angle_min_rad) / scan.angle_increment_rad).astype(np.int64)
-        valid = (idx >= 0) & (idx < n)
-        ranges = np.asarray(scan.ranges_m, dtype=np.float64)[idx[valid]]
-        hit = np.isfinite(ranges) & (ranges < scan.max_range_m)
-        if scan.flags is not None:
-            hit &= np.asarray(scan.flags)[idx[valid]] == 0
-        mm = np.where(
-            hit, np.clip(np.rint(np.nan_to_num(ranges) * 1000.0), 0, NO_RETURN_MM), NO_RETURN_MM
-        )
-        out[valid] = mm
-        return out.tolist()
-
-    def _simstat(self, now: float) -> SimStat:
-        truth = self._robot.truth()
-        period_ms = round(self._period_s * 1000.0)
-        return SimStat(
-            true_x_mm=round(truth.x_m * 1000.0),
-            true_y_mm=round(truth.y_m * 1000.0),
-            true_th_deg=round(math.degrees(truth.theta_rad)),
-            sim_interval_ms=period_ms,
-            real_interval_ms=period_ms,
-            last_interval_ms=max(0, min(0xFFFF, round((now - self._s.last_cycle_s) * 1000.0))),
-        )
-
-
-def _int16(value: float) -> int:
-    return max(-32768, min(32767, round(value)))

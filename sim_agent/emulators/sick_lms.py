@@ -26,53 +26,45 @@ operating mode do not.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import os
-import select
 import socket
 import struct
-import termios
 import threading
 import time
-import tty
 from collections import deque
-from collections.abc import Callable, Mapping
-from types import MappingProxyType
-from typing import ClassVar
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.drivers.sick_lms import (
-    ACK,
+from agent.types import BeamFlag
+from agent.wire.sick_lms import (
     BAUD_MODES,
     BAUD_OF_MODE,
     CONFIG_BLOCK_LEN,
     MIRROR_HZ,
-    NAK,
     PASSWORD,
     POWER_ON_BAUD,
     RANGE_MODES,
-    STATUS_OK,
     Command,
     Mode,
     Reply,
-    Telegram,
-    TelegramReader,
     Units,
     Variant,
+    wire_time_s,
+)
+from agent.wire.sick_telegram import ACK, NAK, STATUS_OK, Telegram, TelegramReader
+from sim_agent.emulators.robot_port import SimRobotPort
+from sim_agent.emulators.sick_lms_lines import HostLine, PtyLine, TcpLine
+from sim_agent.emulators.sick_lms_sensor_side import (
     default_config_block,
     encode_measurements,
     encode_power_up,
     encode_ranges,
     encode_reply,
     encode_status_data,
-    wire_time_s,
 )
-from agent.types import BeamFlag
-from sim_agent.emulators.robot_port import SimRobotPort
 
 log = logging.getLogger(__name__)
 
@@ -89,107 +81,6 @@ def scan_period_s(variant: Variant, baud: int, telegram_bytes: int | None = None
     """
     size = telegram_bytes if telegram_bytes is not None else 2 * variant.values + 10
     return max(wire_time_s(size, baud), variant.revolutions / MIRROR_HZ)
-
-
-class _Line:
-    """One host connection: a byte pipe plus what the emulator knows of the host's rate."""
-
-    def read(self, wait_s: float) -> bytes | None:
-        """Bytes from the host within ``wait_s`` (b"" if none); None once the host is gone."""
-        raise NotImplementedError
-
-    def write(self, data: bytes) -> bool:
-        """Send to the host; False if the connection broke."""
-        raise NotImplementedError
-
-    def host_baud(self) -> int | None:
-        """The rate the host talks at, None when unknown."""
-        raise NotImplementedError
-
-    def note_baud_telegram(self, baud: int) -> None:
-        """The host sent a baud telegram naming ``baud``."""
-
-    def close(self) -> None:
-        raise NotImplementedError
-
-
-class _TcpLine(_Line):
-    def __init__(self, sock: socket.socket) -> None:
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.settimeout(1.0)  # bounds sendall() when the host stops reading
-        self._sock = sock
-        self._declared: int | None = None
-
-    def read(self, wait_s: float) -> bytes | None:
-        try:
-            ready, _, _ = select.select([self._sock], [], [], wait_s)
-            if not ready:
-                return b""
-            data = self._sock.recv(4096)
-        except (OSError, ValueError):
-            return None
-        return data or None
-
-    def write(self, data: bytes) -> bool:
-        try:
-            self._sock.sendall(data)
-        except OSError:
-            return False
-        return True
-
-    def host_baud(self) -> int | None:
-        return self._declared
-
-    def note_baud_telegram(self, baud: int) -> None:
-        self._declared = baud
-
-    def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self._sock.shutdown(socket.SHUT_RDWR)
-        self._sock.close()
-
-
-class _PtyLine(_Line):
-    _SPEEDS: ClassVar[Mapping[int, int]] = MappingProxyType(
-        {getattr(termios, f"B{b}"): b for b in BAUD_MODES if hasattr(termios, f"B{b}")}
-    )  # termios speed code -> baud (some platforms lack B500000)
-
-    def __init__(self) -> None:
-        self.master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo or line editing before the host opens the port
-        os.set_blocking(self.master, False)
-        self.path = os.ttyname(self._slave)
-
-    def read(self, wait_s: float) -> bytes | None:
-        try:
-            ready, _, _ = select.select([self.master], [], [], wait_s)
-            return os.read(self.master, 4096) if ready else b""
-        except BlockingIOError:
-            return b""
-        except OSError:
-            return None
-
-    def write(self, data: bytes) -> bool:
-        view = memoryview(data)
-        try:
-            while view:
-                view = view[os.write(self.master, view) :]
-        except BlockingIOError:
-            log.debug("pty full: %d bytes lost (nobody reading)", len(view))
-        except OSError:
-            return False
-        return True
-
-    def host_baud(self) -> int | None:
-        try:
-            return self._SPEEDS.get(termios.tcgetattr(self.master)[5], -1)
-        except termios.error:
-            return -1
-
-    def close(self) -> None:
-        for fd in (self.master, self._slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
 
 
 class SickLmsEmulator:
@@ -234,7 +125,7 @@ class SickLmsEmulator:
         self._rx = TelegramReader({lms_address})
         self._baud = baud
         self._mode = Mode.REQUEST
-        self._line: _Line | None = None
+        self._line: HostLine | None = None
         self._line_lock = threading.Lock()
         self._server: socket.socket | None = None
         self._threads: list[threading.Thread] = []
@@ -275,7 +166,7 @@ class SickLmsEmulator:
     def start_pty(self) -> str:
         """Power on behind a new pseudo-terminal; return the device path for the host."""
         self._check_stopped()
-        line = _PtyLine()
+        line = PtyLine()
         self._line = line
         self._url = line.path
         self._spawn(self._serve, "device")
@@ -392,7 +283,7 @@ class SickLmsEmulator:
                 return
             log.debug("LMS emulator: host connected from %s", peer)
             with self._line_lock:
-                old, self._line = self._line, _TcpLine(sock)
+                old, self._line = self._line, TcpLine(sock)
             if old is not None:
                 old.close()
 
@@ -419,7 +310,7 @@ class SickLmsEmulator:
                 self._receive(line, data)
             self._service(line)
 
-    def _service(self, line: _Line | None) -> None:
+    def _service(self, line: HostLine | None) -> None:
         """Timed work: boot completion, restart requests and the scan stream."""
         now = time.monotonic()
         if self._power_up_pending and now >= self._boot_until:
@@ -453,7 +344,7 @@ class SickLmsEmulator:
 
     # ---- receiving -------------------------------------------------------------------------
 
-    def _receive(self, line: _Line, data: bytes) -> None:
+    def _receive(self, line: HostLine, data: bytes) -> None:
         crc_errors = self._rx.crc_errors
         for tel in self._rx.feed(data):
             if tel.address is not None:
@@ -461,14 +352,14 @@ class SickLmsEmulator:
         if self._rx.crc_errors > crc_errors and self._can_talk(line):
             self._send(line, bytes((NAK,)))
 
-    def _can_talk(self, line: _Line | None) -> bool:
+    def _can_talk(self, line: HostLine | None) -> bool:
         """Whether the host can hear the sensor now."""
         if line is None or self._silent or self._booting(time.monotonic()):
             return False
         host = line.host_baud()
         return host is None or host == self._baud
 
-    def _handle(self, line: _Line, tel: Telegram) -> None:
+    def _handle(self, line: HostLine, tel: Telegram) -> None:
         baud_request = None
         if tel.command == Command.MODE and tel.data:
             baud_request = BAUD_OF_MODE.get(tel.data[0])
@@ -484,7 +375,7 @@ class SickLmsEmulator:
         if baud_request is not None:
             line.note_baud_telegram(baud_request)
 
-    def _dispatch(self, line: _Line, tel: Telegram) -> None:
+    def _dispatch(self, line: HostLine, tel: Telegram) -> None:
         cmd, data = tel.command, tel.data
         if cmd == Command.MODE and data:
             self._mode_change(line, data)
@@ -518,7 +409,7 @@ class SickLmsEmulator:
         else:
             self._reply(line, Reply.NOT_ACKNOWLEDGED)
 
-    def _mode_change(self, line: _Line, data: bytes) -> None:
+    def _mode_change(self, line: HostLine, data: bytes) -> None:
         mode = data[0]
         if mode == Mode.INSTALLATION:
             ok = data[1:9] == PASSWORD
@@ -545,7 +436,7 @@ class SickLmsEmulator:
 
     # ---- sending ---------------------------------------------------------------------------
 
-    def _reply(self, line: _Line, code: int, data: bytes = b"") -> None:
+    def _reply(self, line: HostLine, code: int, data: bytes = b"") -> None:
         self._send(line, encode_reply(code, data, STATUS_OK, self._address))
 
     def _occupy_line(self, n_bytes: int, start: float | None = None) -> None:
@@ -555,7 +446,7 @@ class SickLmsEmulator:
         begin = time.monotonic() if start is None else start
         self._line_free = max(begin, self._line_free) + busy
 
-    def _send(self, line: _Line, data: bytes, start: float | None = None) -> bool:
+    def _send(self, line: HostLine, data: bytes, start: float | None = None) -> bool:
         """Write to the host (which heard the request, so listens at our rate)."""
         self._occupy_line(len(data), start)
         if line.write(data):
@@ -563,14 +454,14 @@ class SickLmsEmulator:
         log.debug("LMS emulator: host connection broke while sending")
         return False
 
-    def _emit(self, line: _Line | None, data: bytes, start: float | None = None) -> bool:
+    def _emit(self, line: HostLine | None, data: bytes, start: float | None = None) -> bool:
         """Unprompted output: sent only if the host listens at the sensor's rate."""
         if line is not None and self._can_talk(line):
             return self._send(line, data, start)
         self._occupy_line(len(data), start)
         return False
 
-    def _stream_scan(self, line: _Line | None, now: float) -> None:
+    def _stream_scan(self, line: HostLine | None, now: float) -> None:
         """Send the scan due at ``_next_scan``.
 
         A real LMS streams on its own clock, so the schedule runs from when the scan was

@@ -1,8 +1,10 @@
 """One agent with simulated drivers, attached over Zenoh to a running world process.
 
 ``pe-agent --sim --role pursuer --id 1``: the same core, runner and Zenoh bus as on a robot;
-only the drivers differ. The world's sensor frames are the clock: the runner ticks once per
-frame at the frame's simulated time, so a slow host slows the game instead of breaking it.
+only the drivers differ (:func:`agent.wiring.build_runner` puts it together). The world's
+sensor frames are the clock: the runner ticks once per frame at the frame's simulated time, so a
+slow host slows the game instead of breaking it; drivers that stamp readings themselves (the
+P2OS and SICK drivers on the world's emulators) stamp on :class:`SimClock`, the agent's clock.
 """
 
 from __future__ import annotations
@@ -12,20 +14,21 @@ import logging
 import queue
 import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import zenoh
 
 from agent.config import Config
-from agent.core.step import build_context, initial_state
 from agent.drivers.p2os import MobileSimLaser, P2osBase
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
 from agent.maps.loader import load_map
-from agent.ports import BaseDriver, LaserDriver
+from agent.ports import BaseDriver, Clock, LaserDriver, Visualizer
 from agent.protocol import keys
-from agent.runtime import AgentRunner, Visualizer, save_team_map
+from agent.runtime import AgentRunner, save_team_map
 from agent.transport.zenoh_bus import ZenohBus
 from agent.types import RobotId, Role
+from agent.wiring import Drivers, RunMode, build_runner
 from sim_agent.drivers.sensor_frames import FrameError, SensorFrame, decode_frame, encode_command
 from sim_agent.drivers.simulated import RobotIO, SimBase, SimCamera, SimLaser
 
@@ -91,22 +94,30 @@ def run_sim_agent(
             last_frame = time.monotonic()
             clock.frame(f.time_s)
             if runner is None:
-                ctx = build_context(me, config, grid, f.start, localization, config.sim.seed)
-                camera = SimCamera(io) if me.role is Role.PURSUER else None
-                base, laser = _drivers(config, f.ports, io, localization == "truth", clock)
-                runner = AgentRunner(initial_state(ctx), base, laser, camera, bus, viz)
+                runner = build_runner(
+                    RunMode.SIM_PROCESS,
+                    config,
+                    me,
+                    grid,
+                    f.start,
+                    localization=localization,
+                    open_drivers=partial(_open_drivers, config, me, f.ports, io, localization == "truth"),
+                    open_bus=lambda: bus,  # joined at the start: the world waits for every token
+                    clock=clock,
+                    viz=viz,
+                )
                 log.info(
                     "%s: first frame at t=%.1f s, playing (%s, %s)",
                     me,
                     f.time_s,
-                    type(base).__name__,
-                    type(laser).__name__,
+                    type(runner.base).__name__,
+                    type(runner.laser).__name__,
                 )
             io.odometry.append(f.odometry)
             if f.scan is not None:
                 io.scans.append(f.scan)
-            if f.detections is not None:
-                io.detections.append(f.detections)
+            if f.camera is not None:
+                io.camera.append(f.camera)
             runner.tick(f.time_s)
             if runner.state.game_over is not None:
                 after += 1
@@ -115,7 +126,7 @@ def run_sim_agent(
         return 0
     finally:
         if runner is not None:
-            log.info("%s: %d ticks, bus invalid=%d", me, len(runner.step_times_s), bus.invalid)
+            log.info("%s: %d ticks, bus invalid=%d", me, runner.step_times.count, bus.invalid)
             runner.close()
             if save_map is not None:
                 save_team_map(runner.state, save_map)
@@ -126,7 +137,8 @@ def run_sim_agent(
 
 class SimClock:
     """Simulated time now (s), from the last sensor frame's world time and the wall time
-    since, at the game's speed: the clock of drivers that stamp data themselves."""
+    since, at the game's speed: an agent process's :class:`agent.ports.Clock`, the one its
+    drivers that stamp data themselves stamp on."""
 
     def __init__(self, speed: float) -> None:
         self.speed = speed
@@ -136,12 +148,21 @@ class SimClock:
     def frame(self, sim_s: float) -> None:
         self._sim_s, self._wall_s = sim_s, time.monotonic()
 
-    def __call__(self) -> float:
+    def now(self) -> float:
         return self._sim_s + (time.monotonic() - self._wall_s) * self.speed
 
 
+def _open_drivers(
+    config: Config, me: RobotId, ports: dict[str, str], io: RobotIO, truth: bool, clock: Clock
+) -> Drivers:
+    """This robot's drivers on ``clock``: base and laser as :func:`_drivers` picks them, and
+    the simulated camera of a pursuer."""
+    base, laser = _drivers(config, ports, io, truth, clock)
+    return Drivers(base, laser, SimCamera(io) if me.role is Role.PURSUER else None)
+
+
 def _drivers(
-    config: Config, ports: dict[str, str], io: RobotIO, truth: bool, sim_clock: SimClock
+    config: Config, ports: dict[str, str], io: RobotIO, truth: bool, clock: Clock
 ) -> tuple[BaseDriver, LaserDriver]:
     """The simulated drivers, or the real P2OS / SICK drivers on the world's emulators."""
     base: BaseDriver = SimBase(io)
@@ -151,7 +172,7 @@ def _drivers(
     if "base" in ports:
         p2os = P2osBase.open(
             ports["base"],
-            clock=sim_clock,
+            clock=clock.now,
             sim_truth=truth,
             max_v_mps=config.robot.max_v_mps,
             max_w_radps=config.robot.max_w_radps,
@@ -160,5 +181,5 @@ def _drivers(
         if ports.get("laser") == "mobilesim":
             laser = MobileSimLaser(p2os.connection)
     if ports.get("laser", "").startswith("socket://"):
-        laser = SickLmsDriver(SickLmsConfig(port=ports["laser"], resolution_deg=1.0), clock=sim_clock)
+        laser = SickLmsDriver(SickLmsConfig(port=ports["laser"], resolution_deg=1.0), clock=clock.now)
     return base, laser

@@ -30,9 +30,10 @@ import zenoh
 
 from agent.config import Config
 from agent.maps.loader import load_map
+from agent.ports import Visualizer
 from agent.protocol import keys
-from agent.runtime import Visualizer, map_path_for, save_team_map
-from agent.transport.zenoh_bus import make_zenoh_config
+from agent.runtime import map_path_for, save_team_map
+from agent.transport.session import ZenohFlags, open_session
 from agent.types import RobotId, Role
 from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
 from sim_agent.run.lockstep import LockstepGame, Progress
@@ -157,19 +158,6 @@ def _finish(result: GameResult, args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- multi-process parts
 
 
-def _session(config: Config, args: argparse.Namespace) -> zenoh.Session:
-    conf = make_zenoh_config(
-        config.zenoh,
-        mode=args.mode,
-        connect=args.connect,
-        listen=args.listen,
-        no_multicast_scouting=args.no_multicast_scouting,
-        cfg=args.cfg,
-        config_file=args.zenoh_config,
-    )
-    return zenoh.open(conf)
-
-
 def _stop_on_signals() -> threading.Event:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -182,7 +170,7 @@ def run_world(config: Config, args: argparse.Namespace) -> int:
     from sim_agent.run.world_server import WorldServer
 
     stop = _stop_on_signals()
-    session = _session(config, args)
+    session = open_session(config.zenoh, args)
     world_viz = None
     opened = open_recording(config.game.game_id, _sink(args, "world"))
     if opened is not None:
@@ -219,7 +207,7 @@ def run_agent(config: Config, args: argparse.Namespace, me: RobotId) -> int:
     opened = open_recording(config.game.game_id, _sink(args, f"{me.role.value}{me.number}"))
     if opened is not None:
         viz = RerunViz(opened[0])
-    session = _session(config, args)
+    session = open_session(config.zenoh, args)
     save = map_path_for(args.save_map, me, several=False) if args.save_map is not None else None
     return run_sim_agent(config, me, session, stop, args.localization, viz, save)
 
@@ -348,8 +336,7 @@ def _watch(
     result_path: Path,
 ) -> str | None:
     """Follow the world's status until it reports a result (returned as JSON text)."""
-    conf = make_zenoh_config(config.zenoh, connect=[seed_ep], no_multicast_scouting=True)
-    session = zenoh.open(conf)
+    session = open_session(config.zenoh, ZenohFlags(connect=(seed_ep,), no_multicast_scouting=True))
     latest: dict[str, Any] = {}
     got = threading.Event()
 

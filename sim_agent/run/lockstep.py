@@ -2,23 +2,25 @@
 
 Each cycle: the world advances 100 ms, sensors are handed to each robot's simulated drivers,
 every agent runs one tick (in id order), and the messages they published are delivered for
-the next cycle. Nothing reads a clock, so the same seed gives the same game bit for bit,
-as fast as the CPU allows.
+the next cycle. Every agent's clock is the world's time (:class:`WorldClock`) and no
+decision reads a wall clock, so the same seed gives the same game bit for bit, as fast as the CPU allows.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from agent.config import Config
-from agent.core.step import build_context, initial_state
 from agent.maps.grid import OccupancyGrid
 from agent.maps.loader import load_map
-from agent.runtime import AgentRunner, Visualizer
+from agent.ports import Clock, Visualizer
+from agent.runtime import AgentRunner
 from agent.types import Pose2, RobotId, Role
+from agent.wiring import Drivers, RunMode, build_runner
 from sim_agent.drivers.memory_bus import MemoryHub
 from sim_agent.drivers.simulated import RobotIO, SimBase, SimCamera, SimLaser
 from sim_agent.world import scenario
@@ -44,6 +46,22 @@ def setup_world(config: Config, grid: OccupancyGrid) -> tuple[World, dict[RobotI
     return world, starts
 
 
+class WorldClock:
+    """:class:`agent.ports.Clock` on the world's simulated time: every agent's clock here."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def now(self) -> float:
+        return self.world.time_s
+
+
+def _sim_drivers(io: RobotIO, rid: RobotId, _clock: Clock) -> Drivers:
+    """The simulated drivers of one robot (they pass on the world's stamps: no clock of their own)."""
+    camera = SimCamera(io) if rid.role is Role.PURSUER else None
+    return Drivers(SimBase(io), SimLaser(io), camera)
+
+
 class LockstepGame:
     """A whole game in one process; ``run()`` plays it to the end."""
 
@@ -60,6 +78,7 @@ class LockstepGame:
         self.hub = MemoryHub(config.game.game_id)
         self.referee = Referee(config, self.world, config.game.map)
         self.world_viz = world_viz
+        self.clock = WorldClock(self.world)
         self.ios: dict[RobotId, RobotIO] = {}
         self.runners: dict[RobotId, AgentRunner] = {}
         seeds = [(p.x_m, p.y_m) for r, p in starts.items() if r.role is Role.PURSUER]
@@ -68,13 +87,19 @@ class LockstepGame:
                 send_velocity=lambda v, w, rid=rid: self.world.command(rid, v, w),
                 send_pan=lambda p, rid=rid: self.world.set_camera_pan(rid, p),
             )
-            ctx = build_context(
-                rid, config, self.grid, starts[rid], localization, config.sim.seed, seeds=seeds
-            )
-            camera = SimCamera(io) if rid.role is Role.PURSUER else None
             self.ios[rid] = io
-            self.runners[rid] = AgentRunner(
-                initial_state(ctx), SimBase(io), SimLaser(io), camera, self.hub.endpoint(rid), viz
+            self.runners[rid] = build_runner(
+                RunMode.LOCKSTEP,
+                config,
+                rid,
+                self.grid,
+                starts[rid],
+                localization=localization,
+                open_drivers=partial(_sim_drivers, io, rid),
+                open_bus=partial(self.hub.endpoint, rid),
+                clock=self.clock,
+                viz=viz,
+                seeds=seeds,
             )
 
     def kill(self, rid: RobotId) -> None:
@@ -94,14 +119,14 @@ class LockstepGame:
             if laser:
                 io.scans.append(w.scan(rid))
             if camera and rid.role is Role.PURSUER:
-                ds = w.detections(rid)
-                if ds is not None:
-                    io.detections.append(ds)
+                seen = w.camera(rid)
+                if seen is not None:
+                    io.camera.append(seen)
         timeout = self.referee.check_time()
         if timeout is not None:
             self.hub.post(timeout.sender, timeout)
         for rid in sorted(self.runners):
-            self.runners[rid].tick(w.time_s)
+            self.runners[rid].tick(self.clock.now())
         self.referee.observe(self.hub.flush())
         if self.world_viz is not None:
             self.world_viz(w)

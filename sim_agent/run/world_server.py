@@ -177,7 +177,7 @@ class WorldServer:
                             self.starts[rid],
                             w.odometry(rid),
                             scan if self.config.sim.laser == "sim" else None,
-                            w.detections(rid) if camera and rid.role is Role.PURSUER else None,
+                            w.camera(rid) if camera and rid.role is Role.PURSUER else None,
                             self.ports[rid],
                         ),
                     )

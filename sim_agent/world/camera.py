@@ -1,11 +1,12 @@
-"""A simulated PTZ camera: renders the world, runs the real marker detector on the image.
+"""A simulated PTZ camera: renders the world from the camera's pose, as the real one films it.
 
 The simulation hands the camera a callback that returns a :class:`WorldView` (the map, this
-robot's true pose, the other robots — the evader with its :class:`MarkerPanel` — distractors,
-the latest laser scan and the simulation time). Each :meth:`SimCamera.poll` renders at most
-one frame per ``frame_period_s`` of simulation time from the camera pose (robot pose, mount,
-pan), detects markers exactly as on the real robot, and returns the detection sets. Pan and
-zoom follow :meth:`point` at a finite slew rate, like the real pedestal.
+robot's true pose, the other robots — the evader with its :class:`MarkerPanel` — distractors
+and the simulation time). Each :meth:`SimCamera.poll` renders at most one frame per
+``frame_period_s`` of simulation time from the camera pose (robot pose, mount, pan) and
+returns it as a :class:`~agent.types.CameraFrame`; the agent's perception stage detects the
+marker in it with its own laser scan, exactly as on the robot. Pan and zoom follow
+:meth:`point` at a finite slew rate, like the real pedestal.
 """
 
 from __future__ import annotations
@@ -17,16 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.drivers.ptz_camera import (
-    AimConfig,
-    PtzPose,
-    aim_pan,
-    best_detection_bearing,
-    slew_toward,
-)
-from agent.estimation.marker_detection import CameraModel, MarkerConfig, MarkerDetector
+from agent.drivers.ptz_units import PtzPose, slew_toward
 from agent.maps.grid import OccupancyGrid
-from agent.types import DetectionSet, LaserScan, Pose2
+from agent.types import CameraFrame, CameraModel, Pose2
 from sim_agent.world.camera_render import Distractor, RenderedRobot, render_frame
 
 log = logging.getLogger(__name__)
@@ -37,7 +31,7 @@ class WorldView:
     """The world as one robot's camera needs it at ``stamp_s`` (simulation seconds).
 
     ``pose`` is this robot's ground-truth pose; ``others`` every other robot (give the evader a
-    marker); ``scan`` this robot's latest laser scan (None: detections carry no range).
+    marker).
     """
 
     stamp_s: float
@@ -45,7 +39,6 @@ class WorldView:
     pose: Pose2
     others: Sequence[RenderedRobot] = ()
     distractors: Sequence[Distractor] = ()
-    scan: LaserScan | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,30 +52,20 @@ class SimCameraConfig:
     zoom_rate_per_s: float = 0.5
     pan_limit_rad: float = math.radians(100.0)
     tilt_limits_rad: tuple[float, float] = (math.radians(-25.0), math.radians(25.0))
-    max_range_m: float = 8.0
     noise: bool = True
-    aim: AimConfig = field(default_factory=AimConfig)
 
 
 class SimCamera:
-    """:class:`~agent.ports.CameraDriver` for the simulator (see the module docstring)."""
+    """A rendering PTZ camera for the simulator (see the module docstring)."""
 
-    def __init__(
-        self,
-        world: Callable[[], WorldView],
-        config: SimCameraConfig | None = None,
-        detection: MarkerConfig | None = None,
-        seed: int | None = 0,
-    ) -> None:
+    def __init__(self, world: Callable[[], WorldView], config: SimCameraConfig | None = None,
+                 seed: int | None = 0) -> None:
         self.config = config or SimCameraConfig()
-        self.detector = MarkerDetector(self.config.camera, detection or MarkerConfig())
         self._world = world
         self._rng = np.random.default_rng(seed) if self.config.noise else None
         self._pose = PtzPose()
         self._target = PtzPose()
         self._last_frame_s: float | None = None
-        self._auto = False
-        self._last_seen: tuple[float, float] | None = None
         self._fault: str | None = None
         self._closed = False
 
@@ -96,24 +79,16 @@ class SimCamera:
         return self._pose
 
     def point(self, pan_rad: float, tilt_rad: float, zoom: float) -> None:
-        """Aim by hand (leaves tracking mode); clamped to the pedestal's limits."""
-        self._auto = False
-        self._set_target(PtzPose(pan_rad, tilt_rad, zoom))
-
-    def track(self, enabled: bool = True) -> None:
-        """Let the camera follow the evader on its own and sweep while it is not seen."""
-        self._auto = enabled
-
-    def _set_target(self, pose: PtzPose) -> None:
+        """Aim; clamped to the pedestal's limits, reached at its slew rates."""
         c = self.config
         self._target = PtzPose(
-            min(max(pose.pan_rad, -c.pan_limit_rad), c.pan_limit_rad),
-            min(max(pose.tilt_rad, c.tilt_limits_rad[0]), c.tilt_limits_rad[1]),
-            min(max(pose.zoom, 0.0), 1.0),
+            min(max(pan_rad, -c.pan_limit_rad), c.pan_limit_rad),
+            min(max(tilt_rad, c.tilt_limits_rad[0]), c.tilt_limits_rad[1]),
+            min(max(zoom, 0.0), 1.0),
         )
 
-    def poll(self) -> list[DetectionSet]:
-        """At most one detection set: rendered when a frame period of sim time has passed."""
+    def poll(self) -> list[CameraFrame]:
+        """At most one frame: rendered when a frame period of sim time has passed."""
         if self._closed:
             return []
         try:
@@ -129,14 +104,7 @@ class SimCamera:
         dt = 0.0 if last is None else view.stamp_s - last
         self._last_frame_s = view.stamp_s
         self._advance(dt)
-        dset = self._frame(view)
-        if self._auto:
-            bearing = best_detection_bearing(dset, self.config.aim.min_confidence)
-            if bearing is not None:
-                self._last_seen = (view.stamp_s, bearing)
-            pan = aim_pan(view.stamp_s, self._pose.pan_rad, self._last_seen, self.config.aim)
-            self._set_target(PtzPose(pan, self._target.tilt_rad, self._target.zoom))
-        return [dset]
+        return [self._frame(view)]
 
     def _advance(self, dt: float) -> None:
         c, p, t = self.config, self._pose, self._target
@@ -146,7 +114,7 @@ class SimCamera:
             slew_toward(p.zoom, t.zoom, c.zoom_rate_per_s, dt),
         )
 
-    def _frame(self, view: WorldView) -> DetectionSet:
+    def _frame(self, view: WorldView) -> CameraFrame:
         cam = self.config.camera
         p = self._pose
         mount = cam.mount
@@ -163,15 +131,9 @@ class SimCamera:
             camera_height_m=cam.height_m,
             tilt_rad=p.tilt_rad,
         )
-        return self.detector.detect(
-            frame.image,
-            p.pan_rad,
-            p.zoom,
-            scan=view.scan,
-            stamp_s=view.stamp_s,
-            max_range_m=self.config.max_range_m,
-            tilt_rad=p.tilt_rad,
-        )
+        image = frame.image
+        image.flags.writeable = False
+        return CameraFrame(view.stamp_s, image, cam, p.pan_rad, p.tilt_rad, p.zoom)
 
     def close(self) -> None:
         """Nothing to release; further polls return nothing."""

@@ -8,7 +8,7 @@ distractors (coloured boxes or posters, drawn as camera-facing billboards) are p
 the same pinhole model, hidden behind walls by the per-column depth buffer, and painted far to
 near. Units: metres and radians; images are BGR ``uint8``.
 
-The pinhole convention matches :mod:`agent.estimation.marker_detection`: the ray of pixel
+The pinhole convention matches :class:`agent.types.CameraModel`: the ray of pixel
 column ``c`` leaves at ``atan((W/2 − (c + 0.5)) / f)`` left of the optical axis.
 """
 

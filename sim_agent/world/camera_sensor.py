@@ -2,9 +2,9 @@
 
 Every pursuer gets a :class:`~sim_agent.world.camera.SimCamera`: it renders the world from the
 robot's camera (the evader carries the paper's yellow marker; posters of similar colours hang
-near walls as distractors) and runs the real marker detector on the image, with ranges from
-the robot's latest laser scan. The world hands the resulting detection sets to the robots'
-simulated camera drivers, so the agent core sees exactly what the real pipeline reports.
+near walls as distractors). The world hands the frames to the robots' simulated camera
+drivers; the agent's perception stage runs the real marker detector on them with its own
+laser scan, exactly as on a robot.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agent.types import DetectionSet, RobotId, Role
+from agent.types import CameraFrame, RobotId, Role
 from sim_agent.world.camera import SimCamera, SimCameraConfig, WorldView
 from sim_agent.world.camera_render import Distractor, MarkerPanel, RenderedRobot
 
@@ -76,11 +76,11 @@ class RenderedCameras:
             for o in w.robots.values()
             if o.rid != rid
         ]
-        return WorldView(w.time_s, w.grid, me.pose, others, self.distractors, w.scan_cache.get(rid))
+        return WorldView(w.time_s, w.grid, me.pose, others, self.distractors)
 
-    def detections(self, rid: RobotId, pan_rad: float) -> DetectionSet | None:
+    def frame(self, rid: RobotId, pan_rad: float) -> CameraFrame | None:
         """Aim ``rid``'s camera and take a frame if one is due (sim time)."""
         cam = self.cameras[rid]
         cam.point(pan_rad, 0.0, 0.0)
-        sets = cam.poll()
-        return sets[-1] if sets else None
+        frames = cam.poll()
+        return frames[-1] if frames else None

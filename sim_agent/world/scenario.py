@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from agent.maps.grid import OccupancyGrid
-from agent.navigation.follow import PlanningGrid, build_planning_grid
+from agent.maps.planning import PlanningGrid, build_planning_grid
 from agent.types import Pose2, RobotId, Role
 
 

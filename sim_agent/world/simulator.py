@@ -29,6 +29,7 @@ from agent.config import RobotConfig, SimConfig
 from agent.maps.grid import OccupancyGrid
 from agent.maps.regions import clearance_m
 from agent.types import (
+    CameraFrame,
     Detection,
     DetectionSet,
     LaserScan,
@@ -348,16 +349,17 @@ class World:
     def set_camera_pan(self, rid: RobotId, pan_rad: float) -> None:
         self.robots[rid].camera_pan_rad = max(-math.pi, min(math.pi, float(pan_rad)))
 
-    def detections(self, rid: RobotId) -> DetectionSet | None:
-        """What robot ``rid``'s camera reports about the evader(s) this frame (None: no frame).
+    def camera(self, rid: RobotId) -> CameraFrame | DetectionSet | None:
+        """What robot ``rid``'s camera gives this frame (None: no frame).
 
-        ``detector = oracle``: a field-of-view, range and line-of-sight model with Gaussian
-        bearing/range noise; ``camera``: rendered images through the real marker detector.
+        ``detector = oracle``: the evader detections of a field-of-view, range and
+        line-of-sight model with Gaussian bearing/range noise; ``camera``: a rendered image, for
+        the agent's own marker detector.
         """
         s = self.sim
         r = self.robots[rid]
         if self.cameras is not None:
-            return self.cameras.detections(rid, r.camera_pan_rad)
+            return self.cameras.frame(rid, r.camera_pan_rad)
         found: list[Detection] = []
         for o in self.robots.values():
             if o.rid.role is not Role.EVADER or o.rid == rid:
@@ -382,18 +384,6 @@ class World:
         return DetectionSet(self.time_s, tuple(found), r.camera_pan_rad, s.camera_fov_rad, s.camera_range_m)
 
     # ------------------------------------------------------------ referee's view
-
-    def true_capture(self, radius_m: float) -> tuple[RobotId, float] | None:
-        """The pursuer truly within ``radius_m`` of an evader (closest first), if any."""
-        best: tuple[RobotId, float] | None = None
-        evaders = [r for r in self.robots.values() if r.rid.role is Role.EVADER]
-        for e in evaders:
-            for p in self.robots.values():
-                if p.rid.role is Role.PURSUER and p.active:
-                    d = e.pose.distance_to(p.pose)
-                    if d <= radius_m and (best is None or d < best[1]):
-                        best = (p.rid, d)
-        return best
 
     def evader_distances(self) -> dict[RobotId, float]:
         """True distance from each active pursuer to the nearest evader (m)."""

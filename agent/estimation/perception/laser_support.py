@@ -1,211 +1,28 @@
-"""Evader detection: a salient colour marker found in camera frames, ranged by the laser.
-
-Pipeline per frame (≈1 ms at 320×240): HSV threshold → opening/closing → external contours →
-shape filters (area, aspect, fill ratio, solidity) → geometric plausibility (apparent size
-and image row against the marker's known size and height, at the laser range when there is
-one) → laser support → several candidates, each with a confidence in [0, 1].
+"""What the robot's own laser scan says about a marker candidate: its range and whether a robot
+carries it.
 
 Laser support is the physical check that tells the marker from things of its colour: the
 marker is carried by a robot, so the laser plane must cut a free-standing, robot-sized body at
 the marker's bearing (a short cluster of returns about the robot's diameter wide, standing in
 front of what lies behind it), where a poster of the same colour hangs on a wall, whose returns
-run on continuously (:func:`laser_support`). A laser return much nearer than the marker's
-apparent size implies is an occluder (a teammate in front, the marker showing above its body):
-the robot is looked for past the occluder, else the size-implied range is reported with a
-larger σ (:func:`range_evidence`). Only the image and the robot's own scan are used.
-
-Geometry is the pinhole model: a pixel column ``u`` (pixel centres at integer ``u``) looks
-along ``bearing = pan − atan((u − cx)/f)`` with ``cx = (width − 1)/2`` and ``f`` the focal
-length in pixels, from the horizontal field of view at zoom 0 and the optical zoom ratio.
-Bearings are CCW-positive in the robot frame; :class:`~agent.types.Detection` values are
-expressed from the robot origin (the camera mount offset is removed once the range is known).
+run on continuously (:func:`laser_support`; :func:`robot_bulge` for a robot touching a wall). A
+laser return much nearer than the marker's apparent size implies is an occluder (a teammate in
+front, the marker showing above its body): the robot is looked for past the occluder
+(:func:`body_behind_occluder`), else the size-implied range is reported with a larger σ
+(:func:`range_evidence`). Beams are seen from the camera (:class:`ScanPoints`), so the parallax
+between the two sensors is handled. Distances in m, angles in rad (robot axes).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.types import BeamFlag, Detection, DetectionSet, LaserScan, Pose2, wrap_angle
-
-
-@dataclass(frozen=True, slots=True)
-class CameraModel:
-    """Intrinsics and mounting of a pan-tilt-zoom camera.
-
-    ``hfov_wide_rad`` is the horizontal field of view at zoom 0; the focal length grows
-    linearly with zoom up to ``zoom_ratio`` times at zoom 1. ``mount`` is the pan axis on the
-    robot (``theta_rad``: where pan 0 looks); ``height_m`` the optical centre above the floor.
-    """
-
-    width_px: int = 320
-    height_px: int = 240
-    hfov_wide_rad: float = math.radians(48.8)
-    zoom_ratio: float = 12.0
-    mount: Pose2 = field(default_factory=lambda: Pose2(0.0, 0.0, 0.0))
-    height_m: float = 0.45
-
-    @property
-    def cx_px(self) -> float:
-        return (self.width_px - 1) / 2.0
-
-    @property
-    def cy_px(self) -> float:
-        return (self.height_px - 1) / 2.0
-
-    def focal_px(self, zoom: float = 0.0) -> float:
-        """Focal length in pixels at ``zoom`` in [0, 1]."""
-        z = min(max(zoom, 0.0), 1.0)
-        wide = (self.width_px / 2.0) / math.tan(self.hfov_wide_rad / 2.0)
-        return wide * (1.0 + (self.zoom_ratio - 1.0) * z)
-
-    def hfov_rad(self, zoom: float = 0.0) -> float:
-        """Horizontal field of view at ``zoom``."""
-        return 2.0 * math.atan((self.width_px / 2.0) / self.focal_px(zoom))
-
-    def column_bearing(self, u_px: float, pan_rad: float, zoom: float = 0.0) -> float:
-        """Bearing (rad, robot frame, from the camera) of image column ``u_px``."""
-        return wrap_angle(
-            self.mount.theta_rad + pan_rad - math.atan((u_px - self.cx_px) / self.focal_px(zoom))
-        )
-
-
-@dataclass(frozen=True, slots=True)
-class MarkerConfig:
-    """What the marker looks like and how strictly candidates are filtered.
-
-    HSV bounds use OpenCV's scale (H 0–179, S and V 0–255); the default accepts saturated
-    yellow (about 40°–68° hue) and rejects orange. Sizes are metres, pixel sizes at 320 px.
-    ``size_tolerance`` is the σ of log(apparent/expected height), ``aspect_tolerance`` that of
-    log(apparent/true width-to-height ratio), ``row_tolerance`` the σ of the image-row error in
-    marker heights. The laser hits the evader's body, whose centre (where
-    the marker is) lies ``body_radius_m`` farther.
-
-    Laser support (:func:`laser_support`): neighbouring returns more than ``jump_min_m`` or
-    ``jump_beams`` beam spacings apart in range belong to different objects, unless the step
-    continues a straight line (within ``line_tolerance`` × that jump); a robot's cluster is
-    ``robot_width_min_m``–``robot_width_max_m`` wide; the confidence factors for a return on a
-    long surface, a narrow free-standing one and one wedged between nearer returns are
-    ``wall_support``, ``narrow_support`` and ``wedged_support``; a long cluster still counts as
-    a robot when it bulges like one (circle fit within ``bulge_tolerance_m`` RMS). Apparent
-    size: height and width agree within ``size_agreement`` (log) or the larger-looking one
-    counts; the range it implies has the relative σ ``size_range_sigma`` (≈0.03 measured on the
-    simulator's renders; a real camera may need more). A laser return nearer than that range by
-    more than ``occluder_margin`` (log) is an occluder (:func:`range_evidence`): a robot hidden
-    behind it gets ``hidden_support``, one that the beams past it should see but do not
-    ``absent_support``; ``body_core`` is the part of the body's angular width searched.
-    """
-
-    hsv_low: tuple[int, int, int] = (20, 110, 80)
-    hsv_high: tuple[int, int, int] = (34, 255, 255)
-    width_m: float = 0.25
-    height_m: float = 0.20
-    centre_height_m: float = 0.40
-    body_radius_m: float = 0.22
-    open_px: int = 3
-    close_px: int = 3
-    min_area_px: int = 12
-    max_area_frac: float = 0.5
-    aspect_range: tuple[float, float] = (0.3, 4.0)
-    min_fill: float = 0.5
-    min_solidity: float = 0.7
-    size_tolerance: float = 0.3
-    row_tolerance: float = 0.6
-    aspect_tolerance: float = 0.5
-    min_confidence: float = 0.05
-    max_candidates: int = 8
-    sigma_pixel: float = 1.0
-    sigma_pan_rad: float = math.radians(0.5)
-    sigma_range_m: float = 0.05
-    max_beam_window_rad: float = math.radians(3.0)
-    jump_min_m: float = 0.15
-    jump_beams: float = 1.5
-    robot_width_min_m: float = 0.2
-    robot_width_max_m: float = 0.6
-    wall_support: float = 0.3
-    narrow_support: float = 0.5
-    wedged_support: float = 0.5
-    line_tolerance: float = 0.4
-    bulge_tolerance_m: float = 0.02
-    size_agreement: float = 0.15
-    occluder_margin: float = 0.1
-    size_range_sigma: float = 0.05
-    body_core: float = 0.8
-    hidden_support: float = 0.8
-    absent_support: float = 0.2
-
-
-@dataclass(frozen=True, slots=True)
-class Blob:
-    """A colour region that passed the shape filters (pixel units, image coordinates)."""
-
-    u_px: float
-    v_px: float
-    x_px: int
-    y_px: int
-    width_px: int
-    height_px: int
-    area_px: int
-    fill: float
-    solidity: float
-
-    @property
-    def shape_score(self) -> float:
-        """1 for a solid rectangle, lower for ragged or hollow shapes."""
-        return min(1.0, self.fill * self.solidity / 0.9)
-
-
-def threshold_marker(bgr: NDArray[np.uint8], cfg: MarkerConfig) -> NDArray[np.uint8]:
-    """Binary mask (0/255) of marker-coloured pixels after opening and closing."""
-    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
-    mask = cv2.inRange(hsv, np.array(cfg.hsv_low, np.uint8), np.array(cfg.hsv_high, np.uint8))
-    if cfg.open_px > 1:
-        k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.open_px, cfg.open_px))
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
-    if cfg.close_px > 1:
-        k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.close_px, cfg.close_px))
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
-    return np.asarray(mask, dtype=np.uint8)
-
-
-def find_blobs(mask: NDArray[np.uint8], cfg: MarkerConfig) -> list[Blob]:
-    """Contours of the mask that pass the area, aspect, fill and solidity filters."""
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    max_area = cfg.max_area_frac * mask.shape[0] * mask.shape[1]
-    lo_aspect, hi_aspect = cfg.aspect_range
-    blobs: list[Blob] = []
-    for c in contours:
-        x, y, w, h = cv2.boundingRect(c)
-        if w * h < cfg.min_area_px or not lo_aspect <= w / h <= hi_aspect:
-            continue
-        roi = mask[y : y + h, x : x + w]
-        m = cv2.moments(roi, binaryImage=True)
-        area = m["m00"]
-        if not cfg.min_area_px <= area <= max_area:
-            continue
-        fill = area / (w * h)
-        hull_area = cv2.contourArea(cv2.convexHull(c))
-        solidity = cv2.contourArea(c) / hull_area if hull_area > 0 else 1.0
-        if fill < cfg.min_fill or solidity < cfg.min_solidity:
-            continue
-        blobs.append(
-            Blob(
-                u_px=x + m["m10"] / area,
-                v_px=y + m["m01"] / area,
-                x_px=x,
-                y_px=y,
-                width_px=w,
-                height_px=h,
-                area_px=int(area),
-                fill=fill,
-                solidity=solidity,
-            )
-        )
-    return blobs
+from agent.estimation.perception.markers import MarkerConfig, gauss
+from agent.types import BeamFlag, LaserScan, Pose2, wrap_angle
 
 
 @dataclass(frozen=True, slots=True)
@@ -526,36 +343,6 @@ def body_behind_occluder(
     return BODY_HIDDEN, None
 
 
-def _gauss(x: float, sigma: float) -> float:
-    return math.exp(-0.5 * (x / sigma) ** 2)
-
-
-def detection_to_map(
-    robot_pose: Pose2,
-    bearing_rad: float,
-    range_m: float,
-    sigma_bearing_rad: float,
-    sigma_range_m: float,
-    pose_cov: NDArray[np.float64] | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Map-frame position (2,) and 2×2 covariance of a target at (range, bearing) from a robot.
-
-    The polar covariance diag(σr², σb²) goes through the polar→Cartesian Jacobian and the robot
-    rotation; an optional 3×3 (x, y, θ) robot pose covariance adds its own Jacobian term.
-    """
-    c, s = math.cos(bearing_rad), math.sin(bearing_rad)
-    ct, st = math.cos(robot_pose.theta_rad), math.sin(robot_pose.theta_rad)
-    rot = np.array([[ct, -st], [st, ct]])
-    local = np.array([range_m * c, range_m * s])
-    offset = rot @ local
-    xy = np.array([robot_pose.x_m, robot_pose.y_m]) + offset
-    j_polar = rot @ np.array([[c, -range_m * s], [s, range_m * c]])
-    cov = j_polar @ np.diag([sigma_range_m**2, sigma_bearing_rad**2]) @ j_polar.T
-    if pose_cov is not None:
-        j_pose = np.array([[1.0, 0.0, -offset[1]], [0.0, 1.0, offset[0]]])
-        cov = cov + j_pose @ np.asarray(pose_cov, dtype=np.float64) @ j_pose.T
-    return xy, 0.5 * (cov + cov.T)
-
 
 @dataclass(frozen=True, slots=True)
 class RangeEvidence:
@@ -610,7 +397,7 @@ def range_evidence(
                 # The laser looks that way and sees nothing: the robot's front must lie beyond
                 # its range (a marker-sized blob on a wall just out of range looks nearer).
                 short = scan.max_range_m - (size_range_m - cfg.body_radius_m)
-                score = _gauss(max(short, 0.0), cfg.size_range_sigma * size_range_m)
+                score = gauss(max(short, 0.0), cfg.size_range_sigma * size_range_m)
                 return RangeEvidence(None, sigma0, score, 1.0, "empty")
         return RangeEvidence(None, sigma0, 1.0, 1.0, "none")
     laser = surface + cfg.body_radius_m
@@ -618,7 +405,7 @@ def range_evidence(
     sup = laser_support(points, bearing_rad, cfg, 2.0 * window_rad)
     if e <= cfg.occluder_margin:
         support = sup.score if sup is not None else 1.0
-        return RangeEvidence(laser, sigma0 + 0.01 * laser, _gauss(e, cfg.size_tolerance), support,
+        return RangeEvidence(laser, sigma0 + 0.01 * laser, gauss(e, cfg.size_tolerance), support,
                              "laser")
     sized = sigma0 + cfg.size_range_sigma * size_range_m
     if sup is not None and sup.score <= cfg.wall_support:
@@ -633,99 +420,3 @@ def range_evidence(
         return RangeEvidence(size_range_m, sized, 1.0, cfg.absent_support, "occluded-absent")
     return RangeEvidence(size_range_m, sized, 1.0, cfg.hidden_support, "occluded-hidden")
 
-
-class MarkerDetector:
-    """Finds marker candidates in BGR frames and turns them into robot-frame detections."""
-
-    def __init__(self, camera: CameraModel | None = None, config: MarkerConfig | None = None):
-        self.camera = camera or CameraModel()
-        self.config = config or MarkerConfig()
-
-    def blobs(self, bgr: NDArray[np.uint8]) -> list[Blob]:
-        """Image-only candidates (no geometry check)."""
-        return find_blobs(threshold_marker(bgr, self.config), self.config)
-
-    def size_range(self, blob: Blob, focal_px: float) -> float:
-        """Camera distance (m) implied by the blob's apparent size: the geometric mean of the
-        height's and the width's, or the nearer of the two when they disagree by more than
-        ``size_agreement`` (log): a partly hidden or cut-off marker only looks smaller."""
-        cfg = self.config
-        by_h = focal_px * cfg.height_m / max(blob.height_px, 1)
-        by_w = focal_px * cfg.width_m / max(blob.width_px, 1)
-        if abs(math.log(by_h / by_w)) > cfg.size_agreement:
-            return min(by_h, by_w)
-        return math.sqrt(by_h * by_w)
-
-    def _expected_row(self, dist_m: float, tilt_rad: float, f: float) -> float:
-        rel = self.config.centre_height_m - self.camera.height_m
-        return self.camera.cy_px - f * math.tan(math.atan2(rel, dist_m) - tilt_rad)
-
-    def detect(
-        self,
-        bgr: NDArray[np.uint8],
-        pan_rad: float,
-        zoom: float = 0.0,
-        scan: LaserScan | None = None,
-        stamp_s: float = 0.0,
-        max_range_m: float = 8.0,
-        tilt_rad: float = 0.0,
-    ) -> DetectionSet:
-        """All plausible markers in one frame taken at this pan/tilt (rad) and zoom ([0, 1]).
-
-        Confidence = shape (fill, solidity, aspect) × size consistency × row consistency ×
-        laser support, at the laser range when the scan gives one (the range is then reported),
-        else at the range implied by the apparent size (range reported as None); a laser that
-        looks that way and sees nothing within its range rules out near, large-looking
-        candidates. A laser return that is part of a long wall cuts the confidence (a poster);
-        one much nearer than the apparent size implies is an occluder: the size-implied range
-        is reported then, with a larger σ (see :func:`range_evidence`).
-        """
-        return self.detect_blobs(
-            self.blobs(bgr), pan_rad, zoom, scan, stamp_s, max_range_m, tilt_rad
-        )
-
-    def detect_blobs(
-        self,
-        blobs: list[Blob],
-        pan_rad: float,
-        zoom: float = 0.0,
-        scan: LaserScan | None = None,
-        stamp_s: float = 0.0,
-        max_range_m: float = 8.0,
-        tilt_rad: float = 0.0,
-    ) -> DetectionSet:
-        """The geometric half of :meth:`detect`: candidates already found in the image."""
-        cfg, cam = self.config, self.camera
-        f = cam.focal_px(zoom)
-        mount = cam.mount
-        found: list[Detection] = []
-        points = ScanPoints.from_scan(scan, mount) if scan is not None and blobs else None
-        for b in blobs:
-            bearing_cam = cam.column_bearing(b.u_px, pan_rad, zoom)
-            size_range = self.size_range(b, f)
-            window = min(0.3 * b.width_px / f, cfg.max_beam_window_rad)
-            ev = range_evidence(points, scan, bearing_cam, window, size_range, cfg)
-            dist, sigma_r, size_score, support = ev.dist_m, ev.sigma_range_m, ev.size_score, ev.support
-            at = dist if dist is not None else size_range
-            expected_h = f * cfg.height_m / at
-            row_err = (b.v_px - self._expected_row(at, tilt_rad, f)) / max(expected_h, 2.0)
-            aspect_err = math.log((b.width_px / b.height_px) / (cfg.width_m / cfg.height_m))
-            shape = b.shape_score * _gauss(aspect_err, cfg.aspect_tolerance)
-            conf = shape * size_score * support * _gauss(row_err, cfg.row_tolerance)
-            if conf < cfg.min_confidence:
-                continue
-            sigma_b = math.hypot((cfg.sigma_pixel + 0.05 * b.width_px) / f, cfg.sigma_pan_rad)
-            if dist is None:
-                found.append(Detection(bearing_cam, None, conf, sigma_b, cfg.sigma_range_m))
-                continue
-            x = mount.x_m + dist * math.cos(bearing_cam)
-            y = mount.y_m + dist * math.sin(bearing_cam)
-            found.append(Detection(math.atan2(y, x), math.hypot(x, y), conf, sigma_b, sigma_r))
-        found.sort(key=lambda d: d.confidence, reverse=True)
-        return DetectionSet(
-            stamp_s=stamp_s,
-            detections=tuple(found[: cfg.max_candidates]),
-            camera_pan_rad=wrap_angle(mount.theta_rad + pan_rad),
-            fov_rad=cam.hfov_rad(zoom),
-            max_range_m=max_range_m,
-        )

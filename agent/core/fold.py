@@ -1,0 +1,213 @@
+"""Folding a tick's inputs into the agent state: pose, the way ahead, peers, detections.
+
+Each function takes the state and returns a new one (plus what it produced: log lines, the
+frames and reports for the belief); none mutates what it is given.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+from agent.config import PursuitPolicy
+from agent.core.state import AgentContext, AgentState, Peers
+from agent.estimation import belief as bel
+from agent.estimation import evader, map_merge
+from agent.estimation.belief import Frame
+from agent.estimation.localization import localize, mask_robots
+from agent.estimation.occupancy import LogOddsGrid
+from agent.navigation.clearance import surroundings
+from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
+from agent.types import DetectionSet, LaserScan, LogLevel, Odometry, Point, RobotId, Role
+
+Log = list[tuple[LogLevel, str]]
+PAPER_NAVIGATION = (PursuitPolicy.IMPROVED_GLOBAL_MAX, PursuitPolicy.ASSIGNED_GLOBAL_MAX)
+
+
+def uses_cycles(ctx: AgentContext) -> bool:
+    """Whether this robot navigates with the paper's limit cycles (the evader, and pursuers
+    under the paper's policies; the baselines keep the platform's re-planning)."""
+    return ctx.me.role is Role.EVADER or ctx.config.game.policy in PAPER_NAVIGATION
+
+
+def fold_pose(state: AgentState, odom: tuple[Odometry, ...], scans: tuple[LaserScan, ...]) -> AgentState:
+    """The pose in the team frame: SLAM (odometry and the newest scan into the filter),
+    ground truth where the simulator gives it, or odometry composed on the start pose."""
+    ctx = state.ctx
+    if state.localizer is not None:
+        seed = (ctx.seed, 1 if ctx.me.role is Role.PURSUER else 0, ctx.me.number)
+        if scans and state.pose is not None:
+            # pursuers know their teammates and where they last saw the evader; the evader
+            # knows the pursuers (it plays against their shared poses)
+            others = [
+                (p.pose.x_m, p.pose.y_m) for r, p in state.peers.states.items() if r.role is Role.PURSUER
+            ]
+            if state.evader.position is not None:
+                others.append(state.evader.position)
+            scans = (mask_robots(scans[-1], state.pose, others, ctx.config.robot.radius_m),)
+        localizer, pose = localize(state.localizer, odom, scans, seed)
+        return replace(state, localizer=localizer, pose=pose if pose is not None else state.pose)
+    if not odom:
+        return state
+    last = odom[-1]
+    if ctx.localization == "truth" and last.truth is not None:
+        return replace(state, pose=last.truth)
+    return replace(state, pose=ctx.start_pose.compose(last.pose))
+
+
+def fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
+    """The newest scan and what it says of the way ahead (:func:`surroundings`); unmapped
+    obstacles are watched only by pursuers under the paper's policies, which go round them on
+    limit cycles."""
+    if not scans:
+        return state
+    ctx = state.ctx
+    s = scans[-1]
+    watch = ctx.me.role is Role.PURSUER and uses_cycles(ctx)
+    around = surroundings(s, state.pose, ctx.planner, ctx.config.robot.radius_m, ctx.nav, watch)
+    return replace(state, scan=s, around=around)
+
+
+def report_frame(r: EvaderReport) -> Frame:
+    """A report as belief evidence (its footprint is cast on the receiver's own cells)."""
+    o = r.observer
+    return Frame(
+        r.stamp_s, (o.x_m, o.y_m, o.theta_rad), r.pan_rad, r.fov_rad, r.range_m, r.position, r.covariance,
+        None, r.bearing_rad, r.sigma_bearing_rad,
+    )
+
+
+def fold_messages(
+    state: AgentState, msgs: tuple[Message, ...], now: float, log: Log
+) -> tuple[AgentState, list[Frame]]:
+    """Peers' states, teammates' evader reports (as belief frames and sightings), shared
+    maps and the game's end."""
+    if not msgs:
+        return state, []
+    me = state.ctx.me
+    peers, seen = dict(state.peers.states), dict(state.peers.seen_s)
+    est, over, lost = state.evader, state.game_over, state.peers.lost
+    maps = state.peer_maps
+    frames: list[Frame] = []
+    for m in msgs:
+        if m.sender == me:
+            continue
+        if isinstance(m, RobotState):
+            peers[m.sender] = m
+            seen[m.sender] = now
+            if m.sender in lost:
+                lost = lost - {m.sender}
+                log.append((LogLevel.INFO, f"peer {m.sender} is back"))
+        elif isinstance(m, EvaderReport):
+            frames.append(report_frame(m))
+            if m.position is not None:
+                est = evader.sighted(est, m.position, m.stamp_s, m.sender, m.covariance)
+        elif isinstance(m, MapUpdate):
+            if m.sender.role is me.role and m.sender.role is Role.PURSUER:
+                maps = {**maps, m.sender: m}
+        elif isinstance(m, GameOver) and over is None:
+            over = m
+            log.append((LogLevel.INFO, f"game over ({m.reason}) announced by {m.sender}"))
+    team = replace(state.peers, states=peers, seen_s=seen, lost=lost)
+    return replace(state, peers=team, peer_maps=maps, evader=est, game_over=over), frames
+
+
+def fold_lost(state: AgentState, lost: tuple[RobotId, ...], log: Log) -> AgentState:
+    """Peers whose liveliness token went away: forgotten, decisions go on without them."""
+    if not lost:
+        return state
+    p = state.peers
+    for r in lost:  # after the game's end, peers leaving is expected
+        if state.game_over is None:
+            log.append((LogLevel.WARN, f"peer {r} lost; the team decides without it"))
+        else:
+            log.append((LogLevel.INFO, f"peer {r} left after the game's end"))
+    team = replace(
+        p,
+        states={k: v for k, v in p.states.items() if k not in lost},
+        seen_s={k: v for k, v in p.seen_s.items() if k not in lost},
+        lost=p.lost | frozenset(lost),
+    )
+    return replace(state, peers=team)
+
+
+def fold_detections(
+    state: AgentState, sets: tuple[DetectionSet, ...]
+) -> tuple[AgentState, list[EvaderReport]]:
+    """This pursuer's detection sets into reports for the team (and the sighting).
+
+    The most confident detection at least ``min_detection_confidence`` sure is a sighting:
+    with a range it is a position (polar covariance turned Cartesian); without one a
+    bearing-only detection, which the belief weights along the bearing. A frame without a sure
+    detection is a negative observation of its footprint."""
+    if not sets or state.pose is None or state.ctx.me.role is not Role.PURSUER:
+        return state, []
+    ctx = state.ctx
+    reports: list[EvaderReport] = []
+    est = state.evader
+    pose = state.pose
+    min_conf = ctx.config.game.min_detection_confidence
+    for ds in sets:
+        sure = [d for d in ds.detections if d.confidence >= min_conf]
+        best = max(sure, key=lambda d: d.confidence, default=None)
+        pos: Point | None = None
+        cov: tuple[float, float, float, float] | None = None
+        bearing: float | None = None
+        sigma_b = 0.0
+        if best is not None and best.range_m is not None:
+            bearing = pose.theta_rad + best.bearing_rad
+            c, s = math.cos(bearing), math.sin(bearing)
+            pos = (pose.x_m + best.range_m * c, pose.y_m + best.range_m * s)
+            # polar -> Cartesian covariance (range along c,s; bearing across)
+            sr2, sb2 = best.sigma_range_m**2, (best.range_m * best.sigma_bearing_rad) ** 2
+            cxy = c * s * (sr2 - sb2)
+            cov = (c * c * sr2 + s * s * sb2, cxy, cxy, s * s * sr2 + c * c * sb2)
+            est = evader.sighted(est, pos, ds.stamp_s, ctx.me, cov, newer_only=False)
+            bearing = None
+        elif best is not None:  # seen by the camera, no range: bearing-only, never a miss
+            bearing, sigma_b = pose.theta_rad + best.bearing_rad, best.sigma_bearing_rad
+        reports.append(
+            EvaderReport(
+                ctx.me, ds.stamp_s, pose, pos, cov, ds.camera_pan_rad, ds.fov_rad, ds.max_range_m,
+                bearing, sigma_b,
+            )
+        )
+    return replace(state, evader=est), reports
+
+
+def fold_belief(state: AgentState, frames: list[Frame], reports: list[EvaderReport]) -> AgentState:
+    """Last tick's own frames and the teammates' frames into the belief; this tick's own
+    reports wait for the next tick, so every pursuer folds the same frames."""
+    if state.belief is None:
+        return state
+    belief = bel.fold(state.ctx.cells, state.belief, [*state.pending, *frames])
+    return replace(state, belief=belief, pending=tuple(report_frame(r) for r in reports))
+
+
+def fresh_peers(peers: Peers, now: float, stale_s: float) -> Peers:
+    """The peers heard from within ``stale_s``, in id order."""
+    fresh = tuple(
+        p for r, p in sorted(peers.states.items()) if now - peers.seen_s.get(r, -math.inf) < stale_s
+    )
+    return replace(peers, fresh=fresh)
+
+
+def map_due(state: AgentState, now: float) -> bool:
+    """Pursuers share their SLAM map every ``map_period_s`` once it holds a scan."""
+    loc = state.localizer
+    return (
+        loc is not None
+        and loc.scans > 0
+        and state.ctx.me.role is Role.PURSUER
+        and now - state.map_sent_s >= state.ctx.team.map_period_s
+    )
+
+
+def team_map(state: AgentState) -> LogOddsGrid | None:
+    """This robot's SLAM map merged with the latest maps its teammates shared (None without
+    SLAM)."""
+    if state.localizer is None:
+        return None
+    grids = [state.localizer.grid, *(map_merge.from_update(m) for _, m in sorted(state.peer_maps.items()))]
+    return map_merge.merge(grids, state.localizer.grid_config)
+

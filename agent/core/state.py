@@ -1,0 +1,196 @@
+"""The agent's state between ticks, what a tick takes in and what it gives out.
+
+Everything here is frozen: a stage of the step returns a new state made with
+:func:`dataclasses.replace`, never mutating the one it was given (the arrays inside are
+read-only), so "replace, never mutate" is enforced by the types, not a convention.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from agent.config import Config, Localization
+from agent.coordination.policies import Decision
+from agent.core.perceive import MarkerPerception, Perception
+from agent.estimation import belief as bel
+from agent.estimation.belief import Belief, BeliefGrid, Frame
+from agent.estimation.evader import EvaderEstimate
+from agent.estimation.localization import SlamLocalizer, start_localizer
+from agent.maps.grid import OccupancyGrid
+from agent.maps.planning import PlanningGrid, build_planning_grid
+from agent.navigation.move import NavConfig, Navigator, NavState, Surroundings
+from agent.protocol.messages import GameOver, MapUpdate, Message, RobotState
+from agent.types import (
+    CameraFrame,
+    DetectionSet,
+    LaserScan,
+    LogLevel,
+    Odometry,
+    Phase,
+    Point,
+    Pose2,
+    RobotId,
+    Role,
+)
+from agent.viz.events import VizItem
+
+
+@dataclass(frozen=True, slots=True)
+class TeamTiming:
+    """How often the team decides and shares, and when a peer counts as gone (s)."""
+
+    peer_stale_s: float = 3.0  # a peer not heard from for this long is left out of decisions
+    decide_s: float = 1.0  # team decisions while tracking, on multiples of this time
+    search_decide_s: float = 2.0  # ... and while searching (the belief moves slowly then)
+    velocity_fresh_s: float = 1.0  # the evader velocity estimate is used this long after a detection
+    map_period_s: float = 2.0  # a pursuer shares its SLAM map this often
+    capture_fresh_s: float = 0.5  # capture is judged on a detection or pose at most this old
+    waypoint_reached_m: float = 1.0  # the random evader picks a new destination this near its goal
+
+
+@dataclass(frozen=True, slots=True)
+class VizTiming:
+    """How often the heavier viz items are drawn (ticks): they are for people, not the loop."""
+
+    belief_ticks: int = 10  # the belief image (a few thousand cells)
+    role_ticks: int = 5  # role labels and the team's targets
+    map_ticks: int = 20  # the SLAM team map (a merge of every teammate's map)
+
+
+@dataclass(frozen=True, slots=True)
+class AgentContext:
+    """What does not change during a game: config, the known map and what is built from it."""
+
+    me: RobotId
+    config: Config
+    grid: OccupancyGrid
+    planner: PlanningGrid
+    cells: BeliefGrid
+    start_pose: Pose2
+    localization: Localization = Localization.TRUTH
+    seed: int = 0
+    nav: NavConfig = field(default_factory=NavConfig)
+    team: TeamTiming = field(default_factory=TeamTiming)
+    viz: VizTiming = field(default_factory=VizTiming)
+    perception: Perception = field(default_factory=MarkerPerception)
+
+    @property
+    def navigator(self) -> Navigator:
+        return Navigator(self.me, self.planner, self.config.robot, self.nav)
+
+
+def build_context(
+    me: RobotId,
+    config: Config,
+    grid: OccupancyGrid,
+    start_pose: Pose2,
+    localization: str = "truth",
+    seed: int = 0,
+    seeds: list[Point] | None = None,
+) -> AgentContext:
+    """Precompute the planning graph and the belief cells (once per game, ~0.1 s)."""
+    try:
+        loc = Localization(localization)
+    except ValueError:
+        choices = ", ".join(x.value for x in Localization)
+        raise ValueError(f"localization must be one of {choices}, got {localization!r}") from None
+    g = config.game
+    planner = build_planning_grid(
+        grid,
+        config.robot.radius_m,
+        g.clearance_margin_m,
+        g.planning_resolution_m,
+        seeds=seeds or [(start_pose.x_m, start_pose.y_m)],
+    )
+    cells = bel.build_belief_grid(grid, planner, g.evader_speed_mps)
+    return AgentContext(me, config, grid, planner, cells, start_pose, loc, seed)
+
+
+@dataclass(frozen=True, slots=True)
+class Peers:
+    """The team as this robot heard it: latest state and when it arrived, per peer; the
+    peers heard from recently (``fresh``, refreshed every tick, id order); the ones lost."""
+
+    states: dict[RobotId, RobotState] = field(default_factory=dict)
+    seen_s: dict[RobotId, float] = field(default_factory=dict)
+    fresh: tuple[RobotState, ...] = ()
+    lost: frozenset[RobotId] = frozenset()
+
+
+@dataclass(frozen=True, slots=True)
+class AgentState:
+    """Everything the agent remembers between ticks (frozen; see the module docstring).
+
+    ``belief`` is the team's evader belief (pursuers only) and ``evader`` the team's estimate
+    of the evader state (eq. 3), both folded from the same camera frames; ``pending`` this
+    pursuer's own frames, folded on the next tick together with the teammates'; ``decision``
+    the last team decision of the pursuit policy (made at ``decided_s``, its targets last
+    moved with the belief of ``decision_stamp_s``); ``goal_s`` when the evader chose its
+    goal; ``nav`` the navigation state; ``around`` what the laser said of the way ahead;
+    ``scan`` the latest laser scan (the perception stage pairs camera frames with it);
+    ``published`` the state this robot last told the team (what its teammates decide from);
+    ``localizer`` the SLAM filter and map (``--localization slam``), ``peer_maps`` the latest
+    map each teammate shared and ``map_sent_s`` when this robot last shared its own.
+    """
+
+    ctx: AgentContext
+    tick: int = 0
+    pose: Pose2 | None = None
+    v_mps: float = 0.0
+    w_radps: float = 0.0
+    phase: Phase = Phase.SEARCH
+    peers: Peers = field(default_factory=Peers)
+    evader: EvaderEstimate = field(default_factory=EvaderEstimate)
+    belief: Belief | None = None
+    pending: tuple[Frame, ...] = ()
+    decision: Decision | None = None
+    decided_s: float = -math.inf
+    decision_stamp_s: float = -math.inf
+    goal_s: float = -math.inf
+    nav: NavState = field(default_factory=NavState)
+    around: Surroundings = field(default_factory=Surroundings)
+    scan: LaserScan | None = None
+    game_over: GameOver | None = None
+    camera_pan_rad: float = 0.0
+    published: RobotState | None = None
+    localizer: SlamLocalizer | None = None
+    peer_maps: dict[RobotId, MapUpdate] = field(default_factory=dict)
+    map_sent_s: float = -math.inf
+
+
+def initial_state(ctx: AgentContext) -> AgentState:
+    """A fresh agent; pursuers start from the uniform belief (nothing known)."""
+    return AgentState(
+        ctx=ctx,
+        belief=bel.uniform(ctx.cells) if ctx.me.role is Role.PURSUER else None,
+        localizer=start_localizer(ctx.start_pose) if ctx.localization is Localization.SLAM else None,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Inputs:
+    """What arrived since the last tick, oldest first within each kind.
+
+    ``frames`` are camera images for the perception stage; ``detections`` detection sets made
+    elsewhere (the simulator's detector model, a camera that detects on board).
+    """
+
+    odometry: tuple[Odometry, ...] = ()
+    scans: tuple[LaserScan, ...] = ()
+    frames: tuple[CameraFrame, ...] = ()
+    detections: tuple[DetectionSet, ...] = ()
+    messages: tuple[Message, ...] = ()
+    peers_lost: tuple[RobotId, ...] = ()
+    faults: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class Outputs:
+    """What the runner must do after this tick."""
+
+    command: tuple[float, float]
+    publish: tuple[Message, ...] = ()
+    camera_pan_rad: float = 0.0
+    viz: tuple[VizItem, ...] = ()
+    log: tuple[tuple[LogLevel, str], ...] = ()

@@ -1,0 +1,196 @@
+"""The planning graph of a known map: shortest paths on the inflated map.
+
+The planner works on a coarse grid (``planning_resolution_m``, 0.2 m by default) whose cells
+are traversable when their centre has at least ``radius + margin`` clearance on the fine map.
+Edges are 8-connected and weighted by length times a clearance penalty, so paths keep to the
+middle of corridors and doors; cells with less than ``radius + margin`` clearance (kept so a
+robot pushed near a wall can plan its way out) cost ``SOFT_PENALTY`` times more. Shortest
+paths come from ``scipy.sparse.csgraph.dijkstra`` (compiled, a few ms on a building), not a
+Python A*. The belief cells (``agent.estimation.belief``) are built on this graph too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.ndimage import binary_dilation, distance_transform_edt
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from agent.maps.grid import OccupancyGrid
+from agent.maps.regions import clearance_m, component_at, largest_interior_component
+from agent.types import Point
+
+_DETOUR_M = 1000.0  # cost of entering an avoided disc: only when there is no way round
+SOFT_PENALTY = 6.0  # extra cost factor of cells closer to a wall than radius + margin
+
+
+@dataclass(frozen=True, slots=True)
+class PlanningGrid:
+    """The coarse traversability graph of a known map (built once per map and robot size)."""
+
+    resolution_m: float
+    origin_x_m: float
+    origin_y_m: float
+    traversable: NDArray[np.bool_]
+    reachable: NDArray[np.bool_]
+    clearance: NDArray[np.float32]
+    node_of_cell: NDArray[np.int64]
+    cell_of_node: NDArray[np.int64]
+    nearest_cell: NDArray[np.int64]
+    graph: csr_matrix
+    node_x_m: NDArray[np.float64]
+    node_y_m: NDArray[np.float64]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.traversable.shape
+
+    def node_at(self, x_m: float, y_m: float) -> int:
+        """The graph node of the reachable cell nearest to a point (points off the map clamp)."""
+        h, w = self.shape
+        r = min(max(int((y_m - self.origin_y_m) / self.resolution_m), 0), h - 1)
+        c = min(max(int((x_m - self.origin_x_m) / self.resolution_m), 0), w - 1)
+        return int(self.node_of_cell[self.nearest_cell[0, r, c], self.nearest_cell[1, r, c]])
+
+    def node_xy(self, nodes: NDArray[np.int64] | int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Centres (m) of graph nodes."""
+        return self.node_x_m[nodes], self.node_y_m[nodes]
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.cell_of_node)
+
+    def distances_from(self, points: list[Point]) -> NDArray[np.float64]:
+        """Path length (m) from the nearest of ``points`` to every node (inf if unreachable)."""
+        nodes = sorted({self.node_at(x, y) for x, y in points})
+        d = dijkstra(self.graph, directed=True, indices=nodes, min_only=True)
+        return np.asarray(d, dtype=np.float64)
+
+    def plan(
+        self, start: Point, goal: Point, avoid: tuple[tuple[float, float, float], ...] = ()
+    ) -> tuple[Point, ...]:
+        """Waypoints from start to goal (goal snapped to the nearest reachable cell).
+
+        ``avoid`` holds discs (x, y, radius in m), typically other robots, that the path must
+        go around; the start and goal cells are never blocked. Returns an empty tuple when
+        the goal is not connected to the start.
+        """
+        s, g = self.node_at(*start), self.node_at(*goal)
+        if s == g:
+            return (goal,)
+        graph = self.graph
+        if avoid:
+            xs, ys = self.node_x_m, self.node_y_m
+            blocked = np.zeros(len(xs), dtype=bool)
+            for ax, ay, ar in avoid:
+                blocked |= (xs - ax) ** 2 + (ys - ay) ** 2 < ar * ar
+            blocked[[s, g]] = False
+            graph = self.graph.copy()
+            graph.data = graph.data + _DETOUR_M * blocked[graph.indices]
+        # search near the start first (most paths cost less than 8x the straight distance),
+        # the whole graph if that was not enough
+        limit = 8.0 * math.dist(start, goal) + 5.0
+        _, pred = dijkstra(graph, directed=True, indices=s, return_predecessors=True, limit=limit)
+        if pred[g] < 0:
+            _, pred = dijkstra(graph, directed=True, indices=s, return_predecessors=True)
+        if pred[g] < 0:
+            return ()
+        nodes = [g]
+        while nodes[-1] != s:
+            nodes.append(int(pred[nodes[-1]]))
+        xs, ys = self.node_xy(np.asarray(nodes[::-1][1:], dtype=np.int64))
+        pts = list(zip(xs.tolist(), ys.tolist(), strict=True))
+        gx, gy = self.node_xy(g)
+        if math.hypot(goal[0] - float(gx), goal[1] - float(gy)) < self.resolution_m:
+            pts[-1] = goal
+        return tuple(pts)
+
+    def clearance_at(self, x_m: float, y_m: float) -> float:
+        """Distance (m) from the centre of the cell holding a point to the nearest obstacle
+        (0 off the grid)."""
+        h, w = self.shape
+        r = int((y_m - self.origin_y_m) / self.resolution_m)
+        c = int((x_m - self.origin_x_m) / self.resolution_m)
+        return float(self.clearance[r, c]) if 0 <= r < h and 0 <= c < w else 0.0
+
+    def segment_clear(self, a: Point, b: Point) -> bool:
+        """True when every sample (half a cell apart) along a-b lies on a traversable cell."""
+        length = math.hypot(b[0] - a[0], b[1] - a[1])
+        n = int(length / (0.5 * self.resolution_m)) + 2
+        t = np.arange(n) * (1.0 / (n - 1))
+        col = ((a[0] - self.origin_x_m) + (b[0] - a[0]) * t) * (1.0 / self.resolution_m)
+        row = ((a[1] - self.origin_y_m) + (b[1] - a[1]) * t) * (1.0 / self.resolution_m)
+        h, w = self.shape
+        if min(col[0], col[-1], row[0], row[-1]) < 0:
+            return False
+        if max(col[0], col[-1]) >= w or max(row[0], row[-1]) >= h:
+            return False
+        return bool(self.traversable[row.astype(np.intp), col.astype(np.intp)].all())
+
+
+def build_planning_grid(
+    grid: OccupancyGrid,
+    robot_radius_m: float,
+    margin_m: float,
+    resolution_m: float,
+    seeds: list[Point] | None = None,
+) -> PlanningGrid:
+    """Coarse traversability graph of ``grid`` for a robot of ``robot_radius_m``.
+
+    ``seeds`` are points known to be inside the operating area (robot start poses); the
+    reachable region is the component holding them, or else the largest interior component.
+    """
+    fine_clear = clearance_m(grid)
+    step = max(1, round(resolution_m / grid.resolution_m))
+    res = step * grid.resolution_m
+    h, w = fine_clear.shape[0] // step, fine_clear.shape[1] // step
+    centre = fine_clear[step // 2 :: step, step // 2 :: step][:h, :w]
+    clear = np.ascontiguousarray(centre, dtype=np.float32)
+    trav = clear > (robot_radius_m + margin_m)
+    # a robot already close to a wall must still be able to plan its way out
+    soft = clear > robot_radius_m
+    reach = largest_interior_component(trav)
+    if seeds:
+        comps = [
+            component_at(trav, int((y - grid.origin_y_m) / res), int((x - grid.origin_x_m) / res))
+            for x, y in seeds
+        ]
+        seeded = np.logical_or.reduce(comps)
+        if seeded.any():
+            reach = seeded
+    # cells with only soft clearance that touch the reachable set are usable too
+    reach = reach | (soft & binary_dilation(reach, iterations=2))
+    node_of_cell = np.full((h, w), -1, dtype=np.int64)
+    cells = np.flatnonzero(reach.ravel())
+    node_of_cell.ravel()[cells] = np.arange(len(cells))
+    rows, cols, wts = [], [], []
+    penalty = 1.0 + 2.0 * np.clip(1.0 - clear / 1.0, 0.0, 1.0) + SOFT_PENALTY * ~trav
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        r0, r1 = max(0, -dr), h - max(0, dr)
+        c0, c1 = max(0, -dc), w - max(0, dc)
+        both = reach[r0:r1, c0:c1] & reach[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+        ra, ca = np.nonzero(both)
+        ra, ca = ra + r0, ca + c0
+        rb, cb = ra + dr, ca + dc
+        length = res * math.hypot(dr, dc)
+        rows.append(node_of_cell[ra, ca])
+        cols.append(node_of_cell[rb, cb])
+        wts.append(length * 0.5 * (penalty[ra, ca] + penalty[rb, cb]))
+    n = len(cells)
+    src, dst, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
+    # stored symmetric so queries can run directed (scipy symmetrizes on every undirected call)
+    graph = csr_matrix(
+        (np.concatenate([wt, wt]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
+        shape=(n, n),
+    )
+    _, idx = distance_transform_edt(~reach, return_indices=True)
+    return PlanningGrid(
+        res, grid.origin_x_m, grid.origin_y_m, trav & reach, reach, clear,
+        node_of_cell, cells, np.asarray(idx, dtype=np.int64), graph,
+        grid.origin_x_m + (cells % w + 0.5) * res,
+        grid.origin_y_m + (cells // w + 0.5) * res,
+    )
