@@ -163,7 +163,8 @@ def drive(tmp: Path, w: float, h: float, homes: dict[RobotId, tuple[float, float
     while game.world.time_s < limit_s and len(arrived) < len(goals):
         for rid in goals:
             runner = game.runners[rid]  # the tick's own time, so the policy keeps the forced decision
-            runner.state = replace(runner.state, decision=decision, decided_s=round(game.world.time_s + 0.1, 9))
+            tick_s = round(game.world.time_s + 0.1, 9)
+            runner.state = replace(runner.state, decision=decision, decided_s=tick_s)
         game.cycle()
         for rid, g in goals.items():
             p = game.world.robots[rid].pose

@@ -293,6 +293,7 @@ def test_0_3_mps_for_2_s_reads_0_6_m_matching_the_true_pose(
     assert _assert_odometry_matches_truth([start, *drive], robot.truth_offset) >= len(drive) - 1
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_long_drive_wraps_counters_and_heading_through_the_driver() -> None:
     """Tens of metres through driver and emulator: X and Y pass 27.5 m (15-bit counters wrap

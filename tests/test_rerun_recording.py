@@ -35,6 +35,7 @@ def test_lockstep_game_saves_a_recording(tmp_path: Path) -> None:
     verify(rrd)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_multiprocess_game_merges_every_process_into_one_recording(tmp_path: Path) -> None:
     """Each process saves its part with the game's recording id; the launcher merges them

@@ -23,6 +23,7 @@ from sim_agent.world.simulator import World
 P1 = RobotId(Role.PURSUER, 1)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
     """`pe-agent --role pursuer --id 1 --base socket://... --laser mobilesim` searches without

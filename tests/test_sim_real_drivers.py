@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # multi-process games in real time
+
 # Real time: these games run five processes with camera rendering and hardware emulators, and
 # at a faster speed a loaded 2-core CI machine falls behind the robots' control loops.
 # Ground-truth poses: these games test the drivers and emulators end to end. SLAM through

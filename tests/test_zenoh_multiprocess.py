@@ -34,6 +34,8 @@ from agent.transport.session import make_zenoh_config
 from agent.transport.zenoh_bus import ZenohBus
 from agent.protocol.messages import RobotState
 from agent.types import Pose2, Role, RobotId
+
+pytestmark = pytest.mark.slow  # multi-process games in real time
 conf = make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True)
 s = zenoh.open(conf)
 bus = ZenohBus(s, "t1", RobotId(Role.PURSUER, 2))

@@ -16,6 +16,7 @@ duplicates found by the association are merged (:func:`merge_landmarks`).
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -140,7 +141,7 @@ def reserve_slots(state: SlamState, count: NDArray[np.intp]) -> SlamState:
     need = int((n_valid + count).max())
     grow = 0 if need <= cap else max(cap, need - cap)
 
-    def take(a: NDArray[np.generic]) -> NDArray[np.generic]:
+    def take(a: NDArray[Any]) -> NDArray[Any]:
         a = a[rows, order]
         return np.pad(a, [(0, 0), (0, grow)] + [(0, 0)] * (a.ndim - 2)) if grow else a
 

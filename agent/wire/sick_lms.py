@@ -231,7 +231,7 @@ class Scan:
 
     @property
     def bearings_rad(self) -> NDArray[np.float64]:
-        return self.angle_min_rad + self.angle_increment_rad * np.arange(len(self.values))
+        return self.angle_min_rad + self.angle_increment_rad * np.arange(len(self.values), dtype=np.float64)
 
     @property
     def max_range_m(self) -> float:
@@ -277,7 +277,7 @@ def decode_measurements(
     return Scan(
         values=values,
         flag_bits=(raw >> mode.value_bits).astype(np.uint8),
-        ranges_m=values * units.metres,
+        ranges_m=(values * units.metres).astype(np.float64),
         no_return=values >= mode.first_error_code,
         dazzle=dazzle,
         units=units,

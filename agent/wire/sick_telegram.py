@@ -214,7 +214,7 @@ class TelegramReader:
         if len(buf) < end:
             return ("framing" if foreign else "short"), 0
         crc = buf[end - 2] | (buf[end - 1] << 8)
-        if crc16(buf[start : end - 2]) != crc:
+        if crc16(bytes(buf[start : end - 2])) != crc:
             return ("framing" if foreign else "crc"), 0
         return ("foreign" if foreign else "ok"), end
 
