@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-from agent.config import PursuitPolicy
+from agent.config import Localization, PursuitPolicy
 from agent.core.state import AgentContext, AgentState, Peers
 from agent.estimation import belief as bel
 from agent.estimation import evader, map_merge
@@ -50,7 +50,7 @@ def fold_pose(state: AgentState, odom: tuple[Odometry, ...], scans: tuple[LaserS
     if not odom:
         return state
     last = odom[-1]
-    if ctx.localization == "truth" and last.truth is not None:
+    if ctx.localization is Localization.TRUTH and last.truth is not None:
         return replace(state, pose=last.truth)
     return replace(state, pose=ctx.start_pose.compose(last.pose))
 
