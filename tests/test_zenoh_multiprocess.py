@@ -25,6 +25,8 @@ from agent.transport.zenoh_bus import ZenohBus
 from agent.types import RobotId, Role
 
 P1, P2 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2)
+pytestmark = pytest.mark.slow  # multi-process games in real time
+
 CLI = [sys.executable, "-m", "agent.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
@@ -35,7 +37,6 @@ from agent.transport.zenoh_bus import ZenohBus
 from agent.protocol.messages import RobotState
 from agent.types import Pose2, Role, RobotId
 
-pytestmark = pytest.mark.slow  # multi-process games in real time
 conf = make_zenoh_config(connect=[sys.argv[1]], listen=["tcp/127.0.0.1:0"], no_multicast_scouting=True)
 s = zenoh.open(conf)
 bus = ZenohBus(s, "t1", RobotId(Role.PURSUER, 2))
