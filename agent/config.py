@@ -26,6 +26,7 @@ class PursuitPolicy(StrEnum):
     """``game.policy``: how the pursuers choose their targets (agent.coordination.policies)."""
 
     GLOBAL_MAX = "global-max"
+    FRONTIER = "frontier"  # baseline: nearest unclaimed frontier (explore_lite-style), then straight pursuit
     LOCAL_MAX = "local-max"
     IMPROVED_GLOBAL_MAX = "improved-global-max"
     ASSIGNED_GLOBAL_MAX = "assigned-global-max"
@@ -38,6 +39,7 @@ class EvaderPolicy(StrEnum):
     STATIC = "static"
     RANDOM = "random"
     SMART = "smart"
+    NONE = "none"  # no evader: an exploration-only game, ended at game.explore_target coverage
 
 
 class Localization(StrEnum):
@@ -54,7 +56,7 @@ LOCALIZATIONS = tuple(loc.value for loc in Localization)
 SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on an emulated robot
 SIM_LASERS = ("sim", "mobilesim", "sick")  # simulated, MobileSim's laser over P2OS, emulated SICK LMS
 SIM_DETECTORS = ("oracle", "camera")  # the world's detector model, or rendered images + marker detection
-# What the drivers accept (agent.drivers.sick_lms / ptz_camera; tests/test_robot_config.py checks
+# What the drivers accept (agent.drivers.sick_lms / ptz_camera; tests/drivers/test_robot_config.py checks
 # they agree, so loading a config never imports pyserial or OpenCV).
 LMS_BAUDS = (9600, 19200, 38400, 500000)  # 38400 is the RS-232 maximum; 500000 needs RS-422
 LMS_VARIANTS = ((180, 1.0), (180, 0.5), (100, 1.0), (100, 0.5), (100, 0.25))  # (fov_deg, resolution_deg)
@@ -92,7 +94,9 @@ class GameConfig:
     """
 
     game_id: str = "default"
-    map: str = "corridor"
+    map: str = "corridor"  # the simulated world's building (--map); never read in robot mode
+    prior_map: str | None = None  # a map the pursuers are given (--prior-map); None: blank maps
+    explore_target: float = 0.9  # exploration-only games end at this explored fraction
     capture_radius_m: float = 0.8
     max_time_s: float = 300.0
     pursuer_speed_mps: float = 0.5
@@ -311,6 +315,7 @@ def validate(cfg: Config) -> Config:
         (0 < g.pursuer_speed_mps <= r.max_v_mps, "game.pursuer_speed_mps must be in (0, robot.max_v_mps]"),
         (0 < g.evader_speed_mps <= r.max_v_mps, "game.evader_speed_mps must be in (0, robot.max_v_mps]"),
         (0.01 <= g.period_s <= 1.0, "game.period_s must be in [0.01, 1] s"),
+        (0.0 < g.explore_target <= 1.0, "game.explore_target must be in (0, 1]"),
         (g.policy in PURSUIT_POLICIES, f"game.policy must be one of {', '.join(PURSUIT_POLICIES)}"),
         (
             g.evader_policy in EVADER_POLICIES,

@@ -136,20 +136,24 @@ def open_laser(config: Config, connection: P2osConnection, clock: Clock | None =
     return SickLmsDriver(sick_lms_config(config.laser), clock=(clock or MonotonicClock()).now)
 
 
-def open_camera(config: Config, connection: P2osConnection) -> CameraDriver | None:
-    """The PTZ camera of ``config.camera`` (None without a video source); its control line on
-    the robot's AUX port through ``connection``, or on the host serial port it names."""
+def open_camera(
+    config: Config, connection: P2osConnection, clock: Clock | None = None
+) -> CameraDriver | None:
+    """The PTZ camera of ``config.camera`` (None without a video source), stamping frames on
+    ``clock`` (the runner's); its control line on the robot's AUX port through ``connection``,
+    or on the host serial port it names."""
     if config.camera.video is None:
         return None
     cfg = ptz_camera_config(config.camera)
+    now = (clock or MonotonicClock()).now
     n = aux_port(config.camera)
     if n is None:
-        return PtzCameraDriver.open(cfg)
+        return PtzCameraDriver.open(cfg, clock=now)
     aux = AuxControlLine(
         lambda data: connection.send_aux(data, aux=n), lambda count: connection.request_aux(count, aux=n)
     )
     connection.on_aux(aux.feed, aux=n)
-    return PtzCameraDriver.open(cfg, aux=aux)
+    return PtzCameraDriver.open(cfg, aux=aux, clock=now)
 
 
 def open_drivers(config: Config, base_port: str, sim_truth: bool, clock: Clock) -> Drivers:
@@ -167,7 +171,7 @@ def open_drivers(config: Config, base_port: str, sim_truth: bool, clock: Clock) 
     camera: CameraDriver | None = None
     try:
         laser = open_laser(config, base.connection, clock)
-        camera = open_camera(config, base.connection)
+        camera = open_camera(config, base.connection, clock)
     except BaseException:
         Drivers(base, laser, camera).close()
         raise

@@ -19,9 +19,10 @@ from agent.clock import MonotonicClock
 from agent.config import Config
 from agent.core.state import build_context, initial_state
 from agent.maps.grid import OccupancyGrid
+from agent.maps.loader import load_map
 from agent.ports import BaseDriver, Bus, CameraDriver, Clock, LaserDriver, Visualizer
 from agent.runtime import AgentRunner
-from agent.types import Point, Pose2, RobotId
+from agent.types import Point, Pose2, RobotId, Role
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +57,21 @@ class Drivers:
                 log.exception("error while closing a driver")
 
 
+def agent_map(config: Config, me: RobotId, world: OccupancyGrid | None = None) -> OccupancyGrid | None:
+    """The map an agent is given before the game (None: it starts blank and maps).
+
+    Pursuers get ``game.prior_map`` when one is configured, else nothing: the paper's scenario,
+    every pursuer "at a different position with a blank map". The evader knows its own building
+    (the paper's evader does): the world's map in simulation (``world``), the prior on a robot.
+    Raises :class:`agent.maps.aria.MapFormatError` (or ValueError) for a bad prior map.
+    """
+    if config.game.prior_map is not None:
+        return load_map(config.game.prior_map, config.sim.map_resolution_m)
+    if me.role is Role.EVADER:
+        return world
+    return None
+
+
 OpenDrivers = Callable[[Clock], Drivers]
 """A mode's drivers, opened on the clock they are given (the agent's): every driver that stamps
 readings must take its time from it. If opening fails half-way, it closes what it opened."""
@@ -73,7 +89,7 @@ def build_runner(
     mode: RunMode,
     config: Config,
     me: RobotId,
-    grid: OccupancyGrid,
+    grid: OccupancyGrid | None,
     start: Pose2,
     *,
     localization: str,
@@ -84,8 +100,9 @@ def build_runner(
     seeds: list[Point] | None = None,
 ) -> AgentRunner:
     """One agent, ready to tick: context and initial state of ``me`` starting at ``start`` on
-    ``grid``, the drivers ``open_drivers`` makes on ``clock`` (the mode's default when None),
-    the bus of ``open_bus`` and the visualizer; the runner ticks on the same ``clock``.
+    ``grid`` (the map it was given, :func:`agent_map`; None: a blank map it builds), the
+    drivers ``open_drivers`` makes on ``clock`` (the mode's default when None), the bus of
+    ``open_bus`` and the visualizer; the runner ticks on the same ``clock``.
 
     ``seeds`` are the points the planning graph is grown from (default: the start position).
     Order: context first (pure), then the drivers, then the bus, so a robot joins the team

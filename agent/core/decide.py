@@ -98,9 +98,9 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
     )
     decision, decided_s = prev, state.decided_s
     if due:
-        predicted = bel.predict(ctx.cells, belief.p, now + g.period_s - belief.stamp_s)
+        predicted = bel.predict(state.world.cells, belief.p, now + g.period_s - belief.stamp_s)
         decision = policies.decide(
-            g, ctx.cells, predicted, team, ctx.me,
+            g, state.world.cells, predicted, team, ctx.me,
             tracking=tracking, velocity=_velocity(state, belief, now), previous=prev,
             heading_rad=pose.theta_rad,
         )
@@ -109,7 +109,7 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
         # a new camera frame: the symmetric random walk does not move the belief's mode, so
         # q* comes from the posterior
         assert prev is not None
-        decision = policies.follow(prev, ctx.cells, belief.p, team, g, _velocity(state, belief, now))
+        decision = policies.follow(prev, state.world.cells, belief.p, team, g, _velocity(state, belief, now))
     assert decision is not None
     state = replace(
         state, decision=decision, decided_s=decided_s, decision_stamp_s=belief.stamp_s,
@@ -118,7 +118,7 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
     goal = decision.targets[ctx.me]
     speed = g.pursuer_speed_mps
     replan_s = 2.0 if tracking else 5.0
-    n = ctx.navigator
+    n = state.navigator
     if uses_cycles(ctx):
         movers = [_mover(p) for p in state.peers.fresh if p.sender.role is Role.PURSUER]
         radius = 2.0 * ctx.config.robot.radius_m + ctx.nav.cycle_margin_m
@@ -143,14 +143,14 @@ def evader(state: AgentState, now: float) -> tuple[AgentState, Command]:
     g = ctx.config.game
     here = (pose.x_m, pose.y_m)
     policy = g.evader_policy
-    n = ctx.navigator
+    n = state.navigator
     if policy == EvaderPolicy.STATIC:
         return replace(state, phase=Phase.IDLE, nav=replace(state.nav, goal=None, path=())), (0.0, 0.0)
     if policy == EvaderPolicy.RANDOM:
         goal = state.nav.goal
         if goal is None or math.dist(here, goal) < ctx.team.waypoint_reached_m:
             rng = np.random.default_rng([ctx.seed, ctx.me.number, state.tick])
-            goal = evasion.random_target(ctx.cells, rng)
+            goal = evasion.random_target(state.world.cells, rng)
         nav, cmd = move.go(state.nav, n, pose, state.around, goal, now, 0.6 * g.evader_speed_mps, 5.0, ())
         return replace(state, phase=Phase.WANDER, nav=nav), cmd
     pursuers = [p for p in state.peers.fresh if p.sender.role is Role.PURSUER]
@@ -165,9 +165,10 @@ def evader(state: AgentState, now: float) -> tuple[AgentState, Command]:
     goal, goal_s = state.nav.goal, state.goal_s
     if goal is None or state.phase != phase or now - state.goal_s >= every:
         if policy == EvaderPolicy.SMART:
-            goal = evasion.smart_target(ctx.cells, here, hunters, ratio, ctx.config.sim.camera_range_m)
+            cells = state.world.cells
+            goal = evasion.smart_target(cells, here, hunters, ratio, ctx.config.sim.camera_range_m)
         else:
-            goal = evasion.flee_target(ctx.cells, here, hunters, ratio)
+            goal = evasion.flee_target(state.world.cells, here, hunters, ratio)
         goal_s = now
     radius = g.capture_radius_m + ctx.nav.evader_cycle_margin_m
     nav, cmd = move.navigate(

@@ -10,12 +10,13 @@ import math
 from dataclasses import replace
 
 from agent.config import Localization, PursuitPolicy
+from agent.core import mapping
 from agent.core.state import AgentContext, AgentState, Peers
 from agent.estimation import belief as bel
 from agent.estimation import evader, map_merge
 from agent.estimation.belief import Frame
 from agent.estimation.localization import localize, mask_robots
-from agent.estimation.occupancy import LogOddsGrid
+from agent.estimation.occupancy import GridConfig, LogOddsGrid, integrate_scan
 from agent.navigation.clearance import surroundings
 from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
 from agent.types import DetectionSet, LaserScan, LogLevel, Odometry, Point, RobotId, Role
@@ -37,14 +38,7 @@ def fold_pose(state: AgentState, odom: tuple[Odometry, ...], scans: tuple[LaserS
     if state.localizer is not None:
         seed = (ctx.seed, 1 if ctx.me.role is Role.PURSUER else 0, ctx.me.number)
         if scans and state.pose is not None:
-            # pursuers know their teammates and where they last saw the evader; the evader
-            # knows the pursuers (it plays against their shared poses)
-            others = [
-                (p.pose.x_m, p.pose.y_m) for r, p in state.peers.states.items() if r.role is Role.PURSUER
-            ]
-            if state.evader.position is not None:
-                others.append(state.evader.position)
-            scans = (mask_robots(scans[-1], state.pose, others, ctx.config.robot.radius_m),)
+            scans = (_masked(state, scans[-1]),)
         localizer, pose = localize(state.localizer, odom, scans, seed)
         return replace(state, localizer=localizer, pose=pose if pose is not None else state.pose)
     if not odom:
@@ -53,6 +47,58 @@ def fold_pose(state: AgentState, odom: tuple[Odometry, ...], scans: tuple[LaserS
     if ctx.localization is Localization.TRUTH and last.truth is not None:
         return replace(state, pose=last.truth)
     return replace(state, pose=ctx.start_pose.compose(last.pose))
+
+
+def _masked(state: AgentState, scan: LaserScan) -> LaserScan:
+    """``scan`` with the returns of the robots this one knows of flagged (not the building):
+    pursuers know their teammates and where they last saw the evader; the evader knows the
+    pursuers (it plays against their shared poses)."""
+    assert state.pose is not None
+    others = [(p.pose.x_m, p.pose.y_m) for r, p in state.peers.states.items() if r.role is Role.PURSUER]
+    if state.evader.position is not None:
+        others.append(state.evader.position)
+    return mask_robots(scan, state.pose, others, state.ctx.config.robot.radius_m)
+
+
+def fold_map(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
+    """Without SLAM, a pursuer still maps: the newest scan integrated at the pose it has
+    (odometry or ground truth), known robots masked (SLAM's filter maps its own scans)."""
+    if state.mapper is None or not scans or state.pose is None:
+        return state
+    grid = integrate_scan(state.mapper, _masked(state, scans[-1]), state.pose, GridConfig())
+    return replace(state, mapper=grid, mapped_scans=state.mapped_scans + 1)
+
+
+def map_sources(state: AgentState) -> tuple[object, ...]:
+    """What the team map is made of now: this robot's scan count, each teammate's map stamp."""
+    own = state.localizer.scans if state.localizer is not None else state.mapped_scans
+    return (own, *((r, m.stamp_s) for r, m in sorted(state.peer_maps.items())))
+
+
+def fold_known(state: AgentState, now: float) -> AgentState:
+    """On a blank map, the planning graph and belief cells rebuilt from the team map (at most
+    every ``rebuild_s``, when a map changed): the belief carried over, a search decision's
+    cells remapped, the path re-planned at once."""
+    ctx = state.ctx
+    old = state.world
+    if not ctx.blank or ctx.me.role is not Role.PURSUER or state.pose is None:
+        return state
+    if now - old.built_s < ctx.maps.rebuild_s:
+        return state
+    sources = map_sources(state)
+    if sources == old.sources:
+        return state
+    merged = team_map(state)
+    assert merged is not None
+    seeds = [(state.pose.x_m, state.pose.y_m), *((p.pose.x_m, p.pose.y_m) for p in state.peers.fresh
+                                                if p.sender.role is Role.PURSUER)]
+    new = mapping.build(merged, ctx.config, seeds, now, sources, ctx.maps)
+    belief = mapping.carry_belief(state.belief, old.cells, new.cells) if state.belief is not None else None
+    decision = state.decision
+    if decision is not None and not decision.tracking and decision.keys:
+        decision = replace(decision, keys=mapping.remap_keys(decision.keys, old.cells, new.cells))
+    nav = replace(state.nav, path_stamp_s=-math.inf)
+    return replace(state, known=new, belief=belief, decision=decision, nav=nav)
 
 
 def fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
@@ -64,7 +110,7 @@ def fold_scans(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
     ctx = state.ctx
     s = scans[-1]
     watch = ctx.me.role is Role.PURSUER and uses_cycles(ctx)
-    around = surroundings(s, state.pose, ctx.planner, ctx.config.robot.radius_m, ctx.nav, watch)
+    around = surroundings(s, state.pose, state.world.planner, ctx.config.robot.radius_m, ctx.nav, watch)
     return replace(state, scan=s, around=around)
 
 
@@ -180,7 +226,7 @@ def fold_belief(state: AgentState, frames: list[Frame], reports: list[EvaderRepo
     reports wait for the next tick, so every pursuer folds the same frames."""
     if state.belief is None:
         return state
-    belief = bel.fold(state.ctx.cells, state.belief, [*state.pending, *frames])
+    belief = bel.fold(state.world.cells, state.belief, [*state.pending, *frames])
     return replace(state, belief=belief, pending=tuple(report_frame(r) for r in reports))
 
 
@@ -193,21 +239,22 @@ def fresh_peers(peers: Peers, now: float, stale_s: float) -> Peers:
 
 
 def map_due(state: AgentState, now: float) -> bool:
-    """Pursuers share their SLAM map every ``map_period_s`` once it holds a scan."""
-    loc = state.localizer
+    """Pursuers share their map every ``map_period_s`` once it holds a scan."""
+    scans = state.localizer.scans if state.localizer is not None else state.mapped_scans
     return (
-        loc is not None
-        and loc.scans > 0
+        state.own_map is not None
+        and scans > 0
         and state.ctx.me.role is Role.PURSUER
         and now - state.map_sent_s >= state.ctx.team.map_period_s
     )
 
 
 def team_map(state: AgentState) -> LogOddsGrid | None:
-    """This robot's SLAM map merged with the latest maps its teammates shared (None without
-    SLAM)."""
-    if state.localizer is None:
+    """This robot's map merged with the latest maps its teammates shared (None for a robot
+    that does not map: the evader)."""
+    own = state.own_map
+    if own is None:
         return None
-    grids = [state.localizer.grid, *(map_merge.from_update(m) for _, m in sorted(state.peer_maps.items()))]
-    return map_merge.merge(grids, state.localizer.grid_config)
+    grids = [own, *(map_merge.from_update(m) for _, m in sorted(state.peer_maps.items()))]
+    return map_merge.merge(grids, GridConfig())
 

@@ -12,13 +12,15 @@ from dataclasses import dataclass, field
 
 from agent.config import Config, Localization
 from agent.coordination.policies import Decision
+from agent.core import mapping
+from agent.core.mapping import KnownMap, MapConfig
 from agent.core.perceive import MarkerPerception, Perception
 from agent.estimation import belief as bel
-from agent.estimation.belief import Belief, BeliefGrid, Frame
+from agent.estimation.belief import Belief, Frame
 from agent.estimation.evader import EvaderEstimate
 from agent.estimation.localization import SlamLocalizer, start_localizer
+from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid
 from agent.maps.grid import OccupancyGrid
-from agent.maps.planning import PlanningGrid, build_planning_grid
 from agent.navigation.move import NavConfig, Navigator, NavState, Surroundings
 from agent.protocol.messages import GameOver, MapUpdate, Message, RobotState
 from agent.types import (
@@ -60,13 +62,13 @@ class VizTiming:
 
 @dataclass(frozen=True, slots=True)
 class AgentContext:
-    """What does not change during a game: config, the known map and what is built from it."""
+    """What does not change during a game: config, the map given (None: a blank map, built
+    while searching) and the structure the agent starts planning on (``known``)."""
 
     me: RobotId
     config: Config
-    grid: OccupancyGrid
-    planner: PlanningGrid
-    cells: BeliefGrid
+    grid: OccupancyGrid | None
+    known: KnownMap
     start_pose: Pose2
     localization: Localization = Localization.TRUTH
     seed: int = 0
@@ -74,37 +76,37 @@ class AgentContext:
     team: TeamTiming = field(default_factory=TeamTiming)
     viz: VizTiming = field(default_factory=VizTiming)
     perception: Perception = field(default_factory=MarkerPerception)
+    maps: MapConfig = field(default_factory=MapConfig)
+    seeds: tuple[Point, ...] = ()
 
     @property
-    def navigator(self) -> Navigator:
-        return Navigator(self.me, self.planner, self.config.robot, self.nav)
+    def blank(self) -> bool:
+        """Whether this agent maps the building as it goes (no map was given)."""
+        return self.grid is None
 
 
 def build_context(
     me: RobotId,
     config: Config,
-    grid: OccupancyGrid,
+    grid: OccupancyGrid | None,
     start_pose: Pose2,
     localization: str = "truth",
     seed: int = 0,
     seeds: list[Point] | None = None,
 ) -> AgentContext:
-    """Precompute the planning graph and the belief cells (once per game, ~0.1 s)."""
+    """The agent's context: the structure of the map it was given (planning graph and belief
+    cells, ~0.1 s), or of a blank map round the team's start poses ``seeds``."""
     try:
         loc = Localization(localization)
     except ValueError:
         choices = ", ".join(x.value for x in Localization)
         raise ValueError(f"localization must be one of {choices}, got {localization!r}") from None
-    g = config.game
-    planner = build_planning_grid(
-        grid,
-        config.robot.radius_m,
-        g.clearance_margin_m,
-        g.planning_resolution_m,
-        seeds=seeds or [(start_pose.x_m, start_pose.y_m)],
+    points = seeds or [(start_pose.x_m, start_pose.y_m)]
+    known = mapping.given(grid, config, points) if grid is not None else mapping.blank(config, points)
+    perception = MarkerPerception(max_range_m=config.camera.max_range_m)
+    return AgentContext(
+        me, config, grid, known, start_pose, loc, seed, perception=perception, seeds=tuple(points)
     )
-    cells = bel.build_belief_grid(grid, planner, g.evader_speed_mps)
-    return AgentContext(me, config, grid, planner, cells, start_pose, loc, seed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,15 +159,44 @@ class AgentState:
     localizer: SlamLocalizer | None = None
     peer_maps: dict[RobotId, MapUpdate] = field(default_factory=dict)
     map_sent_s: float = -math.inf
+    known: KnownMap | None = None
+    mapper: LogOddsGrid | None = None
+    mapped_scans: int = 0
+
+    @property
+    def world(self) -> KnownMap:
+        """The map structure the agent plans and searches on now."""
+        return self.known if self.known is not None else self.ctx.known
+
+    @property
+    def navigator(self) -> Navigator:
+        return Navigator(self.ctx.me, self.world.planner, self.ctx.config.robot, self.ctx.nav)
+
+    @property
+    def own_map(self) -> LogOddsGrid | None:
+        """This pursuer's own occupancy map: the SLAM filter's, or the scans at its pose."""
+        return self.localizer.grid if self.localizer is not None else self.mapper
 
 
 def initial_state(ctx: AgentContext) -> AgentState:
     """A fresh agent; pursuers start from the uniform belief (nothing known)."""
+    pursuer = ctx.me.role is Role.PURSUER
+    slam = ctx.localization is Localization.SLAM
+    loc = start_localizer(ctx.start_pose) if slam else None
     return AgentState(
         ctx=ctx,
-        belief=bel.uniform(ctx.cells) if ctx.me.role is Role.PURSUER else None,
-        localizer=start_localizer(ctx.start_pose) if ctx.localization is Localization.SLAM else None,
+        belief=bel.uniform(ctx.known.cells) if pursuer else None,
+        localizer=loc,
+        known=ctx.known,
+        mapper=empty_start_map(ctx.start_pose) if pursuer and not slam else None,
     )
+
+
+def empty_start_map(start: Pose2) -> LogOddsGrid:
+    """An empty map round the start, on the team's lattice (as the SLAM filter's own)."""
+    cfg = GridConfig()
+    res = cfg.resolution_m
+    return empty_grid(cfg, Pose2(round(start.x_m / res) * res, round(start.y_m / res) * res, 0.0))
 
 
 @dataclass(frozen=True, slots=True)

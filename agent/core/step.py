@@ -10,8 +10,10 @@ One tick, by stage:
 1. **perceive** (:mod:`agent.core.perceive`): camera frames through the marker detector with
    the tick's laser scan;
 2. **fold** (:mod:`agent.core.fold`): the pose (SLAM on odometry and laser by default, with
-   the returns of known robots masked, else odometry or ground truth), the way ahead, peers
-   and their shared maps, detections into reports and the evader belief, the game's end;
+   the returns of known robots masked, else odometry or ground truth), the own map (SLAM's,
+   or the scans at that pose), peers and their shared maps, on a blank map the planning graph
+   and belief cells rebuilt from the team map (:mod:`agent.core.mapping`), the way ahead,
+   detections into reports and the evader belief, the game's end;
 3. **decide** (:mod:`agent.core.decide`): capture, the pursuit policy of ``game.policy`` on
    the belief or the evasion policy of ``game.evader_policy``, or stop; driving there is
    :mod:`agent.navigation.move` (Move To Destination, limit cycles, give-way);
@@ -43,12 +45,14 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     log: fold.Log = []
     publish: list[Message] = []
     state = fold.fold_pose(state, inputs.odometry, inputs.scans)
+    state = fold.fold_map(state, inputs.scans)
+    state, frames = fold.fold_messages(state, inputs.messages, now, log)
+    state = fold.fold_lost(state, inputs.peers_lost, log)
+    state = fold.fold_known(state, now)
     state = fold.fold_scans(state, inputs.scans)
     detections = inputs.detections
     if inputs.frames:
         detections = (*detections, *perceive.detect(inputs.frames, state.scan, ctx.perception))
-    state, frames = fold.fold_messages(state, inputs.messages, now, log)
-    state = fold.fold_lost(state, inputs.peers_lost, log)
     state, reports = fold.fold_detections(state, detections)
     publish.extend(reports)
     state = fold.fold_belief(state, frames, reports)
@@ -93,8 +97,8 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     state = replace(state, published=own)
     publish.append(own)
     if fold.map_due(state, now):
-        assert state.localizer is not None
-        publish.append(map_merge.to_update(state.localizer.grid, ctx.me, now))
+        assert state.own_map is not None
+        publish.append(map_merge.to_update(state.own_map, ctx.me, now))
         state = replace(state, map_sent_s=now)
     return state, Outputs((v, w), tuple(publish), state.camera_pan_rad, viz.items(state, before), tuple(log))
 

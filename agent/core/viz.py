@@ -1,7 +1,7 @@
 """What the agent shows: viz items (plain values, no Rerun) for what changed this tick.
 
 Paths, goals, the active limit cycle, the team's targets and capture points, the role label,
-the belief and the SLAM team map; the heavier items on the periods of
+the belief, the team map and (on a blank map) its frontiers; the heavier items on the periods of
 :class:`agent.core.state.VizTiming`.
 """
 
@@ -16,6 +16,7 @@ from agent.core.state import AgentState
 from agent.estimation import belief as bel
 from agent.estimation.belief import Belief, BeliefGrid
 from agent.estimation.occupancy import LogOddsGrid, occupied_255
+from agent.maps.frontiers import frontiers
 from agent.types import Point
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
 
@@ -60,11 +61,15 @@ def items(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
         estimate = (d.evader,) if d.evader is not None else ()
         out.append(VizPoints(f"{base}/evader_estimate", estimate, 0.2, (255, 60, 60)))
     if state.belief is not None and state.tick % every.belief_ticks == 1:
-        out.append(_belief_image(state.ctx.cells, state.belief, f"{base}/belief"))
-    if state.localizer is not None and state.tick % every.map_ticks == 1:
+        out.append(_belief_image(state.world.cells, state.belief, f"{base}/belief"))
+    if state.own_map is not None and state.tick % every.map_ticks == 1:
         merged = team_map(state)
         assert merged is not None
-        out.append(_map_image(merged, f"{base}/slam_map"))
+        out.append(_map_image(merged, f"{base}/team_map"))
+        if state.ctx.blank:
+            found = frontiers(state.world.planner)
+            out.append(VizPoints(f"{base}/frontiers", tuple(map(tuple, found.points(state.world.planner))),
+                                 0.06, (0, 220, 255)))
     if state.tick == 1:
         out.append(VizText("events", f"{me} started"))
     return tuple(out)

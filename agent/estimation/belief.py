@@ -39,7 +39,7 @@ from scipy.ndimage import distance_transform_edt
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from agent.maps.grid import OccupancyGrid
+from agent.maps.grid import UNKNOWN, OccupancyGrid
 from agent.maps.planning import PlanningGrid
 from agent.types import Point
 
@@ -110,9 +110,17 @@ class BeliefGrid:
 
 
 def build_belief_grid(
-    grid: OccupancyGrid, planner: PlanningGrid, evader_speed_mps: float, cell_m: float = CELL_M
+    grid: OccupancyGrid,
+    planner: PlanningGrid,
+    evader_speed_mps: float,
+    cell_m: float = CELL_M,
+    unknown_opaque: bool = False,
 ) -> BeliefGrid:
-    """Belief cells over ``planner``'s reachable region, links from its graph edges."""
+    """Belief cells over ``planner``'s reachable region, links from its graph edges.
+
+    ``unknown_opaque``: unknown map cells block the camera's view like walls (a map being
+    built: only space the laser has seen can be seen empty, so an unseen wall never lets a
+    miss clear the room behind it)."""
     f = max(1, round(cell_m / planner.resolution_m))
     res = f * planner.resolution_m
     h, w = planner.shape
@@ -129,8 +137,9 @@ def build_belief_grid(
     g = planner.graph.tocoo()
     a, b = block_node[g.row], block_node[g.col]
     cross = a != b
-    pairs = np.unique(np.stack([a[cross], b[cross]], axis=1), axis=0)
-    ia, ib = pairs[:, 0], pairs[:, 1]
+    # unique (a, b) pairs in lexicographic order, as one int64 key (np.unique(axis=0) sorts
+    # structured rows, ~20x slower)
+    ia, ib = np.divmod(np.unique(a[cross].astype(np.int64) * n + b[cross]), n)
     ra, ca = np.divmod(cells[ia], W)
     rb, cb = np.divmod(cells[ib], W)
     wt = np.where((ra != rb) & (ca != cb), 0.5, 1.0) / _W_FULL
@@ -142,7 +151,7 @@ def build_belief_grid(
     length = np.hypot(xs[ia] - xs[ib], ys[ia] - ys[ib])
     graph = csr_matrix((length, (ia, ib)), shape=(n, n))
     _, idx = distance_transform_edt(node_of_cell < 0, return_indices=True)
-    occ, occ_res, pad = _occlusion_grid(grid)
+    occ, occ_res, pad = _occlusion_grid(grid, unknown_opaque)
     # the belief cell of every occlusion cell inside a reachable planning cell; n (a spare
     # slot, never a cell) elsewhere
     occ_node = np.full(occ.shape, n, dtype=np.int32)
@@ -160,12 +169,15 @@ def build_belief_grid(
     )
 
 
-def _occlusion_grid(grid: OccupancyGrid) -> tuple[NDArray[np.bool_], float, int]:
+def _occlusion_grid(
+    grid: OccupancyGrid, unknown_opaque: bool = False
+) -> tuple[NDArray[np.bool_], float, int]:
     """Walls at about 0.1 m (a cell is a wall when any map cell in it is), widened by one
     cell crosswise so a ray sampled finer than a cell cannot slip between diagonal wall cells,
-    padded with wall beyond the map so rays never index outside; same origin as the map."""
+    padded with wall beyond the map so rays never index outside; same origin as the map.
+    With ``unknown_opaque`` unknown cells are walls too."""
     f = max(1, round(OCCLUSION_M / grid.resolution_m))
-    occ = grid.occupied()
+    occ = grid.occupied() | (grid.data == UNKNOWN) if unknown_opaque else grid.occupied()
     h, w = -(-occ.shape[0] // f), -(-occ.shape[1] // f)
     padded = np.zeros((h * f, w * f), dtype=bool)
     padded[: occ.shape[0], : occ.shape[1]] = occ
@@ -199,6 +211,33 @@ class Belief:
 def uniform(bg: BeliefGrid, stamp_s: float = 0.0) -> Belief:
     """Nothing known: every free cell equally likely."""
     return Belief(_frozen(np.full(bg.n_nodes, 1.0 / bg.n_nodes)), stamp_s)
+
+
+def transfer(old: BeliefGrid, new: BeliefGrid, p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The belief ``p`` over ``old``'s cells carried to ``new``'s, for a map that grew (ours).
+
+    Both grids must lie on one lattice (origins on multiples of the cell size, as
+    :mod:`agent.core.mapping` builds them). A cell in both keeps its mass; a cell that left
+    the belief (now a wall, or cut off from the team) loses it: the evader cannot be there;
+    a cell that joined (unexplored space the map now reaches) gets the mean mass of the
+    cells kept, as the uniform prior over unexplored space would; then it is renormalised."""
+    res = old.resolution_m
+    dc = round((old.origin_x_m - new.origin_x_m) / res)
+    dr = round((old.origin_y_m - new.origin_y_m) / res)
+    r, c = np.divmod(old.cell_of_node, old.shape[1])
+    r, c = r + dr, c + dc
+    h, w = new.shape
+    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    target = np.full(old.n_nodes, -1, dtype=np.int64)
+    target[inside] = new.node_of_cell[r[inside], c[inside]]
+    kept = target >= 0
+    out = np.zeros(new.n_nodes, dtype=np.float64)
+    out[target[kept]] = p[kept]
+    joined = np.ones(new.n_nodes, dtype=bool)
+    joined[target[kept]] = False
+    if joined.any():
+        out[joined] = float(p[kept].mean()) if kept.any() else 1.0 / new.n_nodes
+    return _frozen(_normalised(new, out))
 
 
 def _frozen(a: NDArray[np.float64]) -> NDArray[np.float64]:

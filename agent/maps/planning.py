@@ -20,7 +20,7 @@ from scipy.ndimage import binary_dilation, distance_transform_edt
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from agent.maps.grid import OccupancyGrid
+from agent.maps.grid import UNKNOWN, OccupancyGrid
 from agent.maps.regions import clearance_m, component_at, largest_interior_component
 from agent.types import Point
 
@@ -44,6 +44,7 @@ class PlanningGrid:
     graph: csr_matrix
     node_x_m: NDArray[np.float64]
     node_y_m: NDArray[np.float64]
+    unknown: NDArray[np.bool_] | None = None  # cells whose centre is unknown (a map being built)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -138,13 +139,18 @@ def build_planning_grid(
     margin_m: float,
     resolution_m: float,
     seeds: list[Point] | None = None,
+    unknown_cost: float | None = None,
 ) -> PlanningGrid:
     """Coarse traversability graph of ``grid`` for a robot of ``robot_radius_m``.
 
     ``seeds`` are points known to be inside the operating area (robot start poses); the
     reachable region is the component holding them, or else the largest interior component.
+    ``unknown_cost`` (a map being built): unknown cells are traversable, their edges cost this
+    factor more, so paths keep to known free space where it is not much longer and lead into
+    unexplored space where it is; only occupied cells are obstacles. None (a known map):
+    unknown cells are obstacles.
     """
-    fine_clear = clearance_m(grid)
+    fine_clear = clearance_m(grid, unknown_is_obstacle=unknown_cost is None)
     step = max(1, round(resolution_m / grid.resolution_m))
     res = step * grid.resolution_m
     h, w = fine_clear.shape[0] // step, fine_clear.shape[1] // step
@@ -169,6 +175,11 @@ def build_planning_grid(
     node_of_cell.ravel()[cells] = np.arange(len(cells))
     rows, cols, wts = [], [], []
     penalty = 1.0 + 2.0 * np.clip(1.0 - clear / 1.0, 0.0, 1.0) + SOFT_PENALTY * ~trav
+    unknown = None
+    if unknown_cost is not None:
+        fine_unknown = grid.data == UNKNOWN
+        unknown = np.ascontiguousarray(fine_unknown[step // 2 :: step, step // 2 :: step][:h, :w])
+        penalty = penalty * np.where(unknown, unknown_cost, 1.0)
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
         r0, r1 = max(0, -dr), h - max(0, dr)
         c0, c1 = max(0, -dc), w - max(0, dc)
@@ -193,4 +204,5 @@ def build_planning_grid(
         node_of_cell, cells, np.asarray(idx, dtype=np.int64), graph,
         grid.origin_x_m + (cells % w + 0.5) * res,
         grid.origin_y_m + (cells // w + 0.5) * res,
+        unknown,
     )

@@ -8,18 +8,11 @@ import numpy as np
 import pytest
 
 from agent.config import RobotConfig, SimConfig
-from agent.maps.grid import FREE, OCCUPIED, OccupancyGrid
 from agent.types import Pose2, RobotId, Role
 from sim_agent.world.simulator import DT_S, World, integrate_unicycle
+from tests.worlds import box_room
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)
-
-
-def box_room(w_m: float = 10.0, h_m: float = 6.0, res: float = 0.05) -> OccupancyGrid:
-    """A closed rectangular room, walls one cell thick on the border."""
-    data = np.full((round(h_m / res), round(w_m / res)), FREE, dtype=np.int8)
-    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = OCCUPIED
-    return OccupancyGrid(data, res, 0.0, 0.0, name="box")
 
 
 def world_with(robots: list[tuple[RobotId, Pose2]], sim: SimConfig | None = None) -> World:

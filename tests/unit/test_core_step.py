@@ -142,7 +142,7 @@ def test_pursuer_draws_its_belief_role_and_targets() -> None:
 
 
 def _mass_near(s, x: float, y: float, radius_m: float) -> float:  # type: ignore[no-untyped-def]
-    cells = s.ctx.cells
+    cells = s.world.cells
     near = (cells.node_x_m - x) ** 2 + (cells.node_y_m - y) ** 2 < radius_m**2
     return float(s.belief.p[near].sum())
 

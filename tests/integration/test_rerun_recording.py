@@ -23,7 +23,7 @@ def verify(path: Path) -> None:
     out = subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     for entity in ("/world/map", "/world/truth/robots", "/world/agents/pursuer1", "/world/agents/evader0",
-                   "/world/agents/pursuer1/belief/cells", "/world/agents/pursuer1/slam_map/cells"):
+                   "/world/agents/pursuer1/belief/cells", "/world/agents/pursuer1/team_map/cells"):
         assert entity in out.stdout, f"{entity} missing from the recording"
 
 

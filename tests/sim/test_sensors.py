@@ -11,7 +11,7 @@ from agent.config import RobotConfig, SimConfig
 from agent.maps.grid import OCCUPIED
 from agent.types import Pose2, RobotId, Role
 from sim_agent.world.simulator import World
-from tests.test_world_physics import box_room
+from tests.worlds import box_room
 
 P1, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.EVADER, 0)
 

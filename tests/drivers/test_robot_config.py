@@ -37,7 +37,7 @@ from agent.types import CameraFrame, LaserScan, Pose2
 from agent.wire import sick_lms
 from agent.wire.sick_lms import Units, Variant
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 LASER = """
 [laser]

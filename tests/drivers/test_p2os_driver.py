@@ -586,7 +586,7 @@ def test_close_on_signals_stops_the_robot(base: P2osBase, robot: KinematicPort) 
         signal.signal(signal.SIGUSR1, previous)
 
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 _DRIVE_UNTIL_SIGNALLED = """
 import sys, time
