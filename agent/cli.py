@@ -6,7 +6,8 @@
     pe-agent --sim --role evader --id 0                  one agent attached to that world
     pe-agent --sim --lockstep --seed 3                   world + agents in one process, fast
 
-Exit codes: 0 the evader was captured (or a robot agent stopped cleanly), 1 time-out, 2 error.
+Exit codes: 0 the evader was captured, the building explored (--evader-policy none) or a robot
+agent stopped cleanly; 1 time-out; 2 error.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=(
             "Zenoh flags follow the zenoh examples; Rerun flags follow the Rerun examples, except "
             "that connecting to a viewer is --connect-viewer (--connect is Zenoh's). "
-            "Exit codes: 0 capture, 1 time-out, 2 error."
+            "Exit codes: 0 capture or explored, 1 time-out, 2 error."
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -70,14 +71,34 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--config", type=Path, help="TOML config file ([game], [robot], [sim], [laser], [camera], [zenoh])"
     )
-    g.add_argument("--map", help="built-in map name (corridor) or an ARIA .map / ROS .yaml file")
+    g.add_argument(
+        "--map",
+        help="--sim: the simulated world's building, a built-in map name (corridor) or an ARIA .map / "
+        "ROS .yaml file; the pursuers do not get it (they start blank and map it)",
+    )
+    g.add_argument(
+        "--prior-map",
+        metavar="FILE",
+        help="a map the pursuers are given in advance (ARIA .map, ROS .yaml or a built-in name), for "
+        "comparisons and buildings mapped before; without it they start on a blank map, on a "
+        "robot too",
+    )
+    g.add_argument(
+        "--explore-target",
+        type=float,
+        help="with --evader-policy none: end the exploration game at this explored fraction (default 0.9)",
+    )
     g.add_argument("--pursuers", type=int, help="number of pursuers in a simulated game (default 2)")
     g.add_argument("--seed", type=int, help="seed of the simulated world (default 0)")
     g.add_argument("--max-time", type=float, help="time limit in simulated seconds (default 300)")
     g.add_argument("--game", help="game id: the Zenoh key prefix pe/<game>/... (default: per launch)")
     g.add_argument("--speed", type=float, help="simulated seconds per wall second (default 1)")
     g.add_argument("--policy", choices=PURSUIT_POLICIES, help="pursuit policy (default improved-global-max)")
-    g.add_argument("--evader-policy", choices=EVADER_POLICIES, help="evasion policy (default limit-cycle)")
+    g.add_argument(
+        "--evader-policy",
+        choices=EVADER_POLICIES,
+        help="evasion policy (default limit-cycle); none: no evader, an exploration-only game",
+    )
     g.add_argument(
         "--localization",
         choices=["slam", "odometry", "truth"],
@@ -164,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _config_from_args(args: argparse.Namespace) -> Config:
     game = {
         "map": args.map,
+        "prior_map": args.prior_map,
+        "explore_target": args.explore_target,
         "max_time_s": args.max_time,
         "game_id": args.game,
         "policy": args.policy,
@@ -196,6 +219,10 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         )
     if args.sim and args.camera is not None:
         p.error("--camera is for robot mode; with --sim use --detector camera")
+    if not args.sim and args.map is not None:
+        p.error("--map is the simulated world's building; on a robot give the map it may use as --prior-map")
+    if args.explore_target is not None and not 0.0 < args.explore_target <= 1.0:
+        p.error("--explore-target must be in (0, 1]")
     if not args.sim and args.role is None:
         p.error("give --sim for a simulated game, or --role and --id to run one robot's agent")
     if args.pursuers is not None and args.pursuers < 1:

@@ -13,9 +13,11 @@ scan variant, units, mount; model, control line, resolution, field of view); ``-
 file can name its devices and the command line can point one run elsewhere (``none`` runs
 without the device the file names, e.g. ``--laser mobilesim --camera none`` on MobileSim).
 
-The start pose in the team frame is the map's ``RobotHome`` labelled ``<role><id>`` (as in
-the built-in map; MobileSim starts robots at a RobotHome), else the ``[robot]`` start pose
-of the config.
+The robot knows only what it maps or is given: with ``--prior-map`` it plans on that map,
+otherwise it starts on a blank map and builds it (never the built-in simulation map; the
+evader needs a prior map of its building). The start pose in the team frame is the prior
+map's ``RobotHome`` labelled ``<role><id>`` (MobileSim starts robots at a RobotHome), else
+the ``[robot]`` start pose of the config.
 """
 
 from __future__ import annotations
@@ -43,15 +45,14 @@ from agent.drivers.p2os_link import P2osConnection
 from agent.drivers.ptz_camera import PtzCameraConfig, PtzCameraDriver, PtzModelName
 from agent.drivers.ptz_lines import AuxControlLine
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
-from agent.maps.loader import load_map
 from agent.ports import CameraDriver, Clock, LaserDriver
 from agent.runtime import AgentRunner, map_path_for, run_realtime, save_team_map
 from agent.transport.session import open_session
 from agent.transport.zenoh_bus import ZenohBus
-from agent.types import Pose2, RobotId
+from agent.types import Pose2, RobotId, Role
 from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
 from agent.wire.sick_lms import Units
-from agent.wiring import Drivers, RunMode, build_runner
+from agent.wiring import Drivers, RunMode, agent_map, build_runner
 
 log = logging.getLogger(__name__)
 
@@ -186,15 +187,17 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
             "--localization slam needs a laser: [laser] port in the config, --laser mobilesim or a "
             "SICK port; without one use --localization odometry"
         )
-    grid = load_map(config.game.map)
-    start = start_pose(config, me, {p.label: p.pose for p in grid.poses})
-    log.warning(
+    grid = agent_map(config, me)  # the prior map, or None: a blank map (never the built-in one)
+    if grid is None and me.role is Role.EVADER:
+        raise ConfigError("the evader plays on a map of its building: give it --prior-map FILE")
+    start = start_pose(config, me, {p.label: p.pose for p in grid.poses} if grid is not None else {})
+    log.info(
         "%s starting at (%.2f, %.2f, %.0f deg) on %s",
         me,
         start.x_m,
         start.y_m,
         math.degrees(start.theta_rad),
-        grid.name,
+        f"the prior map {config.game.prior_map}" if grid is not None else "a blank map",
     )
     truth = args.localization == "truth"  # only MobileSim reports its true pose
     viz: RerunViz | None = None
@@ -204,7 +207,8 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
             config.game.game_id, RerunSink(args.spawn, args.connect_viewer, args.save, args.serve)
         )
         if opened is not None:
-            log_map(opened[0], grid)
+            if grid is not None:
+                log_map(opened[0], grid)
             viz = RerunViz(opened[0], time_name="robot_time")
         runner = build_runner(
             RunMode.ROBOT,

@@ -8,6 +8,8 @@ Gaussian-weighted over about a metre around each cell (:func:`search.score`): wh
 standing there would look at. Every target that stands for the evader (q*_{k+1}, eq. 7) is
 the arg-max refined to sub-cell precision (:func:`belief.most_likely`).
 
+* ``frontier`` (baseline, :mod:`frontier`): the nearest unclaimed frontier of the team map
+  while searching, straight pursuit while tracking.
 * ``global-max`` (Vidal et al. 2002): every pursuer heads for the arg-max of the predicted
   belief over the whole map (the same cell for all, so the team bunches).
 * ``local-max`` (Vidal et al. 2002): each pursuer heads for the arg-max of the predicted
@@ -63,10 +65,13 @@ from scipy.sparse.csgraph import dijkstra
 
 from agent.config import GameConfig
 from agent.coordination import intercept
+from agent.coordination.frontier import frontier_targets
 from agent.coordination.pursuit import capture_point, circle_slots
 from agent.coordination.search import search_modes
 from agent.estimation import belief as bel
 from agent.estimation.belief import BeliefGrid
+from agent.maps.frontiers import frontiers
+from agent.maps.planning import PlanningGrid
 from agent.types import Point, RobotId
 
 LOCAL_WINDOW_M = 2.0
@@ -112,6 +117,7 @@ def decide(
     velocity: Point = (0.0, 0.0),
     previous: Decision | None = None,
     heading_rad: float = 0.0,
+    planner: PlanningGrid | None = None,
 ) -> Decision:
     """Targets for the pursuers ``team`` (id -> position, m) under ``game.policy``.
 
@@ -130,6 +136,8 @@ def decide(
         hiding = bg.distances_from([origin[rid] for rid in sorted(origin)])
     if policy == "global-max":
         d = _global_max(bg, predicted, team, tracking)
+    elif policy == "frontier":
+        d = _frontier(bg, predicted, team, tracking, planner)
     elif policy == "local-max":
         d = _local_max(bg, predicted, team, tracking, me, heading_rad)
     elif policy == "improved-global-max":
@@ -139,8 +147,8 @@ def decide(
     else:
         raise ValueError(f"unknown pursuit policy {policy!r}")
     d = replace(d, origin=origin, hunted=hunted)
-    if tracking or previous is None or previous.tracking:
-        return d
+    if tracking or previous is None or previous.tracking or policy == "frontier":
+        return d  # (a frontier next to a reached one is a new target, not dithering)
     # search targets that moved less than SNAP_M stay put (ours: no dithering, fewer re-plans)
     old = previous.targets
     targets = {r: old[r] if r in old and math.dist(old[r], t) < SNAP_M else t for r, t in d.targets.items()}
@@ -152,6 +160,23 @@ def lead(evader: Point, velocity: Point, pursuer: Point, pursuer_speed_mps: floa
     to get to it (straight line), at most :data:`LEAD_S`."""
     tau = min(LEAD_S, math.dist(evader, pursuer) / pursuer_speed_mps)
     return evader[0] + velocity[0] * tau, evader[1] + velocity[1] * tau
+
+
+def _frontier(
+    bg: BeliefGrid,
+    predicted: NDArray[np.float64],
+    team: dict[RobotId, Point],
+    tracking: bool,
+    planner: PlanningGrid | None,
+) -> Decision:
+    """The nearest-frontier baseline (:mod:`frontier`); straight pursuit while tracking,
+    global-max once no frontier is left (or without a planner)."""
+    targets = None
+    if not tracking and planner is not None:
+        targets = frontier_targets(planner, frontiers(planner), team)
+    if targets is None:
+        return replace(_global_max(bg, predicted, team, tracking), policy="frontier")
+    return Decision("frontier", False, targets, dict.fromkeys(team, "explorer"))
 
 
 def _role(tracking: bool) -> str:
@@ -323,7 +348,7 @@ def follow(
     latest ``belief`` (and its velocity), keeping the roles and the assignment (no path lengths
     needed, so it runs on every new camera frame)."""
     q = bel.most_likely(bg, belief)
-    if previous.policy == "global-max":
+    if previous.policy in ("global-max", "frontier"):
         return replace(previous, targets=dict.fromkeys(previous.targets, q), evader=q)
     if previous.policy == "improved-global-max":
         targets = {

@@ -102,7 +102,7 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
         decision = policies.decide(
             g, state.world.cells, predicted, team, ctx.me,
             tracking=tracking, velocity=_velocity(state, belief, now), previous=prev,
-            heading_rad=pose.theta_rad,
+            heading_rad=pose.theta_rad, planner=state.world.planner,
         )
         decided_s = now
     elif tracking and belief.stamp_s != state.decision_stamp_s:

@@ -1,9 +1,10 @@
 """Log-odds occupancy grid built from laser scans at known (best-particle) poses.
 
 Ray integration is vectorised per scan: the region the beams swept is one polygon (sensor
-origin, then every beam end in order), filled by OpenCV in a single call; that is exactly the
-set of cells some beam crossed, because a scan's visible region is star-shaped from the
-sensor. Cells holding a beam end get the "hit" update instead. No-return beams clear free
+origin, then every beam end in order, the wedge between two beams cut at the nearer one's
+depth), filled by OpenCV in a single call; a scan's visible region is star-shaped from the
+sensor, so that is the set of cells the beams crossed without sweeping past a depth jump.
+Cells holding a beam end get the "hit" update instead. No-return beams clear free
 space up to ``free_range_m`` and mark nothing. The grid grows when a scan reaches past it.
 Orientation follows :mod:`agent.maps.grid`: ``logodds[row, col]``, row 0 at ``origin_y_m``.
 """
@@ -95,21 +96,35 @@ def integrate_scan(grid: LogOddsGrid, scan: LaserScan, pose: Pose2, config: Grid
                    ) -> LogOddsGrid:
     """The grid after one scan taken at robot pose ``pose`` (world frame)."""
     origin, ends, hit = _beam_ends(scan, pose, config)
-    # the free polygon stops half a cell short of each hit, so walls are not cleared
+    # the free polygon stops half a cell short of each hit, so walls are not cleared; between
+    # two neighbouring beams it reaches only the nearer one's depth (each beam still clears its
+    # own line), so the wedge past a depth jump (a wall's end seen edge-on) never sweeps the
+    # wall behind it: vertices in angular order: end_i, then beam i and beam i+1 at that depth
     d = ends - origin
     n = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
-    short = np.where(hit, np.maximum(n - 0.5 * grid.resolution_m, 0.0) / n, 1.0)
-    pts = np.vstack((origin[None, :], origin + d * short[:, None], ends[hit]))
+    reach = np.where(hit, np.maximum(n - 0.5 * grid.resolution_m, 0.0), n)
+    unit = d / n[:, None]
+    depth = np.minimum(reach[:-1], reach[1:])
+    wedge = np.stack((unit[:-1] * depth[:, None], unit[1:] * depth[:, None]), axis=1)
+    chain = np.concatenate((unit * reach[:, None], np.zeros((1, 2))))[:, None, :]
+    body = np.concatenate((chain[:-2], wedge), axis=1).reshape(-1, 2)
+    free_poly = origin + np.vstack((body, chain[-2]))
+    pts = np.vstack((origin[None, :], free_poly, ends[hit]))
     grid = _grow(grid, pts.min(axis=0), pts.max(axis=0), config)
     res = grid.resolution_m
     cells = (pts - [grid.origin_x_m, grid.origin_y_m]) / res  # continuous cell coordinates
     lo = np.maximum(np.floor(cells.min(axis=0)).astype(int), 0)
     hi = np.minimum(np.ceil(cells.max(axis=0)).astype(int) + 1, grid.logodds.shape[::-1])
     # pixel centres sit at integer coordinates in OpenCV, cell centres at +0.5 here
-    poly = np.round((cells[: len(ends) + 1] - lo - 0.5) * (1 << _SUBPIXEL_BITS)).astype(np.int32)
+    poly = np.round((cells[: len(free_poly) + 1] - lo - 0.5) * (1 << _SUBPIXEL_BITS)).astype(np.int32)
     swept = np.zeros((hi[1] - lo[1], hi[0] - lo[0]), dtype=np.uint8)
     cv2.fillPoly(swept, [poly.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
-    hc = np.floor(cells[len(ends) + 1 :]).astype(int) - lo
+    # every beam's own line (a wedge cut short leaves it as a zero-width spike of the polygon)
+    tips = poly[1 + 3 * np.arange(len(ends))]
+    beams = np.stack((np.broadcast_to(poly[0], tips.shape), tips), axis=1)
+    lines = list(beams.reshape(-1, 2, 1, 2))
+    cv2.polylines(swept, lines, False, 1, lineType=cv2.LINE_8, shift=_SUBPIXEL_BITS)
+    hc = np.floor(cells[len(free_poly) + 1 :]).astype(int) - lo
     ok = (hc[:, 0] >= 0) & (hc[:, 1] >= 0) & (hc[:, 0] < swept.shape[1]) & (hc[:, 1] < swept.shape[0])
     hc = hc[ok]
     swept[hc[:, 1], hc[:, 0]] = 2

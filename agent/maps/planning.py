@@ -177,8 +177,10 @@ def build_planning_grid(
     penalty = 1.0 + 2.0 * np.clip(1.0 - clear / 1.0, 0.0, 1.0) + SOFT_PENALTY * ~trav
     unknown = None
     if unknown_cost is not None:
-        fine_unknown = grid.data == UNKNOWN
-        unknown = np.ascontiguousarray(fine_unknown[step // 2 :: step, step // 2 :: step][:h, :w])
+        # a cell is unknown when most of it is and no wall is in it: a thin wall seen from one
+        # side leaves the cells it runs through half unknown, and those are walls, not frontiers
+        blocks = grid.data[: h * step, : w * step].reshape(h, step, w, step)
+        unknown = ((blocks == UNKNOWN).mean(axis=(1, 3)) >= 0.5) & ~(blocks >= 50).any(axis=(1, 3))
         penalty = penalty * np.where(unknown, unknown_cost, 1.0)
     for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
         r0, r1 = max(0, -dr), h - max(0, dr)

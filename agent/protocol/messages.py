@@ -77,7 +77,8 @@ class EvaderReport:
 class GameOver:
     """The game has ended; every robot stops where it is.
 
-    ``reason`` is ``capture``, ``timeout`` or ``abort``; ``captured_by`` names the pursuer
+    ``reason`` is ``capture``, ``timeout``, ``abort`` or ``explored`` (an exploration-only
+    game reached its coverage target); ``captured_by`` names the pursuer
     within r_s (None unless captured); ``distance_m`` is the announcer's measured distance.
     """
 
@@ -120,7 +121,7 @@ MAP_LOGODDS_SCALE = 16.0  # int8 units per log-odds unit: +-127 covers the mappe
 
 Message = RobotState | EvaderReport | GameOver | MapUpdate
 _PHASES = ("search", "pursue", "flee", "hide", "idle", "stopped", "wander")
-_REASONS = ("capture", "timeout", "abort")
+_REASONS = ("capture", "timeout", "abort", "explored")
 
 
 def encode(msg: Message, game: str) -> bytes:

@@ -327,7 +327,8 @@ def play_game(seed: int, args: argparse.Namespace, scoring: Scoring) -> GameRun:
     sim: dict[str, object] = {"seed": seed, "detector": "camera", "pursuers": args.pursuers}
     if args.distractors is not None:
         sim["distractors"] = args.distractors
-    cfg = load_config(None, sim=sim, game={"map": args.map, "max_time_s": args.max_time})
+    game = {"map": args.map, "max_time_s": args.max_time, "prior_map": getattr(args, "prior_map", None)}
+    cfg = load_config(None, sim=sim, game=game)
     game = LockstepGame(cfg, localization=args.localization)
     cams = game.world.cameras
     assert cams is not None, "the camera detector is not active"

@@ -1,10 +1,12 @@
 """One agent with simulated drivers, attached over Zenoh to a running world process.
 
 ``pe-agent --sim --role pursuer --id 1``: the same core, runner and Zenoh bus as on a robot;
-only the drivers differ (:func:`agent.wiring.build_runner` puts it together). The world's
-sensor frames are the clock: the runner ticks once per frame at the frame's simulated time, so a
-slow host slows the game instead of breaking it; drivers that stamp readings themselves (the
-P2OS and SICK drivers on the world's emulators) stamp on :class:`SimClock`, the agent's clock.
+only the drivers differ (:func:`agent.wiring.build_runner` puts it together). A pursuer gets
+the map :func:`agent.wiring.agent_map` gives it (the prior map, or none: it starts blank), the
+evader the world's building. The world's sensor frames are the clock: the runner ticks once
+per frame at the frame's simulated time, so a slow host slows the game instead of breaking it;
+drivers that stamp readings themselves (the P2OS and SICK drivers on the world's emulators)
+stamp on :class:`SimClock`, the agent's clock.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from agent.protocol import keys
 from agent.runtime import AgentRunner, save_team_map
 from agent.transport.zenoh_bus import ZenohBus
 from agent.types import RobotId, Role
-from agent.wiring import Drivers, RunMode, build_runner
+from agent.wiring import Drivers, RunMode, agent_map, build_runner
 from sim_agent.drivers.sensor_frames import FrameError, SensorFrame, decode_frame, encode_command
 from sim_agent.drivers.simulated import RobotIO, SimBase, SimCamera, SimLaser
 
@@ -76,7 +78,8 @@ def run_sim_agent(
         send_pan=lambda p: cmd_pub.put(encode_command(pan_rad=p)),
     )
     bus = ZenohBus(session, game, me)
-    grid = load_map(config.game.map, config.sim.map_resolution_m)
+    world_grid = load_map(config.game.map, config.sim.map_resolution_m)
+    grid = agent_map(config, me, world_grid)
     runner: AgentRunner | None = None
     clock = SimClock(config.sim.speed)
     after = 0
@@ -132,7 +135,7 @@ def run_sim_agent(
                 save_team_map(runner.state, save_map)
         else:
             bus.close()
-        sub.undeclare()
+        sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh leaves it untyped
 
 
 class SimClock:

@@ -38,28 +38,46 @@ from agent.types import RobotId, Role
 from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
 from sim_agent.run.lockstep import LockstepGame, Progress
 from sim_agent.world import scenario
-from sim_agent.world.referee import GameResult
+from sim_agent.world.referee import EXPLORED, GameResult
 
 log = logging.getLogger(__name__)
 
+# agent.cli's exit codes: the game's goal reached (capture, or exploration in an
+# exploration-only game), time-out, error
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
 STARTUP_TIMEOUT_S = 120.0
 
 
 def exit_code(result: GameResult) -> int:
-    return EXIT_CAPTURE if result.captured else EXIT_TIMEOUT
+    """0 when the game reached its goal (capture, or explored), 1 on time-out."""
+    return EXIT_CAPTURE if result.captured or result.reason == EXPLORED else EXIT_TIMEOUT
 
 
-def summary(result: GameResult) -> str:
-    """A few human lines about a finished game."""
-    lines = [
-        f"map {result.map}, seed {result.seed}, {result.pursuers} pursuers",
-        (
+def _outcome(result: GameResult, explore_target: float | None) -> str:
+    if result.reason == EXPLORED:
+        target = f"{explore_target:.0%}" if explore_target is not None else f"{result.explored_fraction:.0%}"
+        return f"explored {target} at {result.explore_time_s:.0f} s"
+    if explore_target is not None:
+        return f"not explored to {explore_target:.0%}: {result.reason} at t={result.sim_time_s:.1f} s"
+    if result.captured:
+        return (
             f"CAPTURED by {result.captured_by} at t={result.capture_time_s:.1f} s "
             f"(announced by {result.announced_by}, true distance {result.true_distance_m} m)"
-            if result.captured
-            else f"not captured: {result.reason} at t={result.sim_time_s:.1f} s"
-        ),
+        )
+    return f"not captured: {result.reason} at t={result.sim_time_s:.1f} s"
+
+
+def summary(result: GameResult, explore_target: float | None = None) -> str:
+    """A few human lines about a finished game; ``explore_target`` for an exploration-only game."""
+    marks = ", ".join(
+        f"{k} s {v:.0%}" for k, v in sorted(result.explored_fraction_at.items(), key=lambda kv: float(kv[0]))
+        if v is not None
+    )
+    lines = [
+        f"map {result.map}, seed {result.seed}, {result.pursuers} pursuers, "
+        + (f"prior map {result.prior_map}" if result.prior_map else "blank maps"),
+        _outcome(result, explore_target),
+        f"explored {result.explored_fraction:.0%} of the building" + (f" ({marks})" if marks else ""),
         f"collisions: robot-wall {result.robot_wall_collisions}, "
         f"robot-robot {result.robot_robot_collisions}; "
         f"closest pursuers {result.min_pursuer_separation_m} m"
@@ -78,8 +96,15 @@ def _sink(args: argparse.Namespace, save_suffix: str = "") -> RerunSink:
     return RerunSink(spawn=args.spawn, connect_url=args.connect_viewer, save_path=save, serve=args.serve)
 
 
-def _progress_line(t: float, phases: dict[str, str], dist: dict[str, float]) -> str:
-    parts = [f"t={t:6.1f} s"]
+def _explore_target(config: Config) -> float | None:
+    """The target of an exploration-only game (None: a pursuit game)."""
+    return config.game.explore_target if scenario.exploration_only(config) else None
+
+
+def _progress_line(
+    t: float, phases: dict[str, str], dist: dict[str, float], explored: float | None = None
+) -> str:
+    parts = [f"t={t:6.1f} s"] + ([f"explored {explored:.0%}"] if explored is not None else [])
     for rid in sorted(phases):
         d = dist.get(rid)
         parts.append(f"{rid} {phases[rid]}" + (f" d={d:.1f}m" if d is not None else ""))
@@ -132,6 +157,7 @@ def run_lockstep(config: Config, args: argparse.Namespace) -> int:
                 p.sim_time_s,
                 {str(k): v for k, v in p.phases.items()},
                 {str(k): v for k, v in p.distances_m.items()},
+                p.explored,
             ),
         )
 
@@ -145,11 +171,11 @@ def run_lockstep(config: Config, args: argparse.Namespace) -> int:
                 save_team_map(runner.state, map_path_for(args.save_map, rid, several=True))
     if viz is not None:
         viz.close()
-    return _finish(result, args)
+    return _finish(result, args, _explore_target(config))
 
 
-def _finish(result: GameResult, args: argparse.Namespace) -> int:
-    print(summary(result))
+def _finish(result: GameResult, args: argparse.Namespace, explore_target: float | None = None) -> int:
+    print(summary(result, explore_target))
     if args.result_json:
         result.write(args.result_json)
     return exit_code(result)
@@ -192,7 +218,7 @@ def run_world(config: Config, args: argparse.Namespace) -> int:
         server.close()
         if opened is not None:
             opened[0].flush(timeout_sec=2.0)
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]  # zenoh leaves it untyped
     if args.result_json:
         result.write(args.result_json)
     return exit_code(result)
@@ -248,6 +274,9 @@ def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str
         config.sim.detector,
         "--no-multicast-scouting",
     ]
+    if config.game.prior_map is not None:
+        out += ["--prior-map", config.game.prior_map]
+    out += ["--explore-target", repr(config.game.explore_target)]
     if args.config:
         out += ["--config", str(args.config)]
     for c in args.cfg:
@@ -286,7 +315,7 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
     world_cmd = [*exe, *common, "--world-only", "--listen", seed_ep, "--result-json", str(result_path),
                  *viewer_args]
     procs["world"] = subprocess.Popen(world_cmd)
-    for rid in scenario.team(config.sim.pursuers):
+    for rid in scenario.game_team(config):  # no evader process in an exploration-only game
         cmd = [
             *exe,
             *common,
@@ -321,7 +350,7 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
         print(f"pe-agent: error: {why}", file=sys.stderr)
         return EXIT_ERROR
     result = GameResult(**{k: v for k, v in json.loads(final).items()})
-    print(summary(result))
+    print(summary(result, _explore_target(config)))
     if args.save and not (args.spawn or args.serve or args.connect_viewer):
         _merge_recordings(args.save)
     return exit_code(result)
@@ -360,7 +389,12 @@ def _watch(
             if latest.get("t") is not None:
                 printer.show(
                     float(latest["t"]),
-                    _progress_line(float(latest["t"]), latest.get("phases", {}), latest.get("dist", {})),
+                    _progress_line(
+                        float(latest["t"]),
+                        latest.get("phases", {}),
+                        latest.get("dist", {}),
+                        latest.get("explored"),
+                    ),
                 )
             world = procs["world"]
             if world.poll() is not None and not got.is_set():
@@ -371,8 +405,8 @@ def _watch(
                 break
     finally:
         printer.done()
-        sub.undeclare()
-        session.close()
+        sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh leaves it untyped
+        session.close()  # type: ignore[no-untyped-call]  # zenoh leaves it untyped
     if latest.get("result"):
         return str(latest["result"])
     if stop.is_set():  # interrupted: the world is still playing, there is no result to wait for

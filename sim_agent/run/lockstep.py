@@ -2,8 +2,10 @@
 
 Each cycle: the world advances 100 ms, sensors are handed to each robot's simulated drivers,
 every agent runs one tick (in id order), and the messages they published are delivered for
-the next cycle. Every agent's clock is the world's time (:class:`WorldClock`) and no
-decision reads a wall clock, so the same seed gives the same game bit for bit, as fast as the CPU allows.
+the next cycle. Pursuers get the map :func:`agent.wiring.agent_map` gives them (the prior
+map, or none: they start blank); the world and the evader know the building. Every agent's
+clock is the world's time (:class:`WorldClock`) and no decision reads a wall clock, so the
+same seed gives the same game bit for bit, as fast as the CPU allows.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from agent.maps.loader import load_map
 from agent.ports import Clock, Visualizer
 from agent.runtime import AgentRunner
 from agent.types import Pose2, RobotId, Role
-from agent.wiring import Drivers, RunMode, build_runner
+from agent.wiring import Drivers, RunMode, agent_map, build_runner
 from sim_agent.drivers.memory_bus import MemoryHub
 from sim_agent.drivers.simulated import RobotIO, SimBase, SimCamera, SimLaser
 from sim_agent.world import scenario
@@ -35,12 +37,13 @@ class Progress:
     sim_time_s: float
     phases: dict[RobotId, str]
     distances_m: dict[RobotId, float]
+    explored: float | None = None  # exploration-only games: the explored fraction so far
 
 
 def setup_world(config: Config, grid: OccupancyGrid) -> tuple[World, dict[RobotId, Pose2]]:
     """The world of a game: robots at their seeded start poses."""
     rng = np.random.default_rng(config.sim.seed)
-    robots = scenario.team(config.sim.pursuers)
+    robots = scenario.game_team(config)
     starts = scenario.start_poses(grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m)
     world = World(grid, [(r, starts[r]) for r in robots], config.sim, config.robot, rng)
     return world, starts
@@ -84,15 +87,16 @@ class LockstepGame:
         seeds = [(p.x_m, p.y_m) for r, p in starts.items() if r.role is Role.PURSUER]
         for rid in sorted(self.world.robots):
             io = RobotIO(
-                send_velocity=lambda v, w, rid=rid: self.world.command(rid, v, w),
-                send_pan=lambda p, rid=rid: self.world.set_camera_pan(rid, p),
+                send_velocity=partial(self.world.command, rid),
+                send_pan=partial(self.world.set_camera_pan, rid),
             )
             self.ios[rid] = io
+            given = agent_map(config, rid, self.grid)
             self.runners[rid] = build_runner(
                 RunMode.LOCKSTEP,
                 config,
                 rid,
-                self.grid,
+                given,
                 starts[rid],
                 localization=localization,
                 open_drivers=partial(_sim_drivers, io, rid),
@@ -122,9 +126,9 @@ class LockstepGame:
                 seen = w.camera(rid)
                 if seen is not None:
                     io.camera.append(seen)
-        timeout = self.referee.check_time()
-        if timeout is not None:
-            self.hub.post(timeout.sender, timeout)
+        over = self.referee.check()
+        if over is not None:  # time-out or explored: the world tells every agent
+            self.hub.post(over.sender, over)
         for rid in sorted(self.runners):
             self.runners[rid].tick(self.clock.now())
         self.referee.observe(self.hub.flush())
@@ -132,13 +136,13 @@ class LockstepGame:
             self.world_viz(w)
 
     def run(self, progress: Callable[[Progress], None] | None = None) -> GameResult:
-        """Play until someone announces the end (capture or time-out)."""
+        """Play until someone announces the end (capture, explored or time-out)."""
         while self.referee.over is None:
             self.cycle()
             if progress is not None and self.world.steps % 10 == 0:
-                progress(
-                    Progress(self.world.time_s, dict(self.referee.phases), self.world.evader_distances())
-                )
+                ref, w = self.referee, self.world
+                explored = ref.coverage.fraction() if ref.explore else None  # scored anyway
+                progress(Progress(w.time_s, dict(ref.phases), w.evader_distances(), explored))
         # one more cycle so every agent hears the announcement and stops where it is
         self.cycle()
         return self.referee.result()

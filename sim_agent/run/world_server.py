@@ -48,7 +48,7 @@ class WorldServer:
         self.game = config.game.game_id
         grid = load_map(config.game.map, config.sim.map_resolution_m)
         rng = np.random.default_rng(config.sim.seed)
-        robots = scenario.team(config.sim.pursuers)
+        robots = scenario.game_team(config)
         self.starts = scenario.start_poses(
             grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m
         )
@@ -75,6 +75,8 @@ class WorldServer:
         self._subs = [
             session.declare_subscriber(f"{keys.ROOT}/{self.game}/sim/*/*/cmd", self._on_cmd),
             session.declare_subscriber(keys.all_robots_topic(self.game, "state"), self._on_msg),
+            # the pursuers' maps, for the referee's explored fraction
+            session.declare_subscriber(keys.all_robots_topic(self.game, "map"), self._on_msg),
             session.declare_subscriber(keys.events(self.game), self._on_msg),
             session.liveliness().declare_subscriber(keys.alive_all(self.game), self._on_alive),
         ]
@@ -195,6 +197,8 @@ class WorldServer:
             "active": [str(r) for r, s in w.robots.items() if s.active],
             "path_m": {str(r): round(s.path_length_m, 2) for r, s in w.robots.items()},
             "over": self.referee.over is not None,
+            # exploration-only games score the team map every cycle anyway (lazily, on new maps)
+            "explored": round(self.referee.coverage.fraction(), 3) if self.referee.explore else None,
             "result": result.to_json() if result else None,
         }
 
@@ -217,9 +221,9 @@ class WorldServer:
                     break
             with self._world_lock:
                 self.world.step()
-            timeout = self.referee.check_time()
-            if timeout is not None:
-                self._events.put(wire.encode(timeout, self.game))
+            over = self.referee.check()
+            if over is not None:  # time-out or explored: the world tells every agent
+                self._events.put(wire.encode(over, self.game))
             self._publish_frames()
             if self.world_viz is not None:
                 self.world_viz(self.world)
@@ -238,6 +242,6 @@ class WorldServer:
                 log.debug("emulator stop failed", exc_info=True)
         for s in self._subs:
             try:
-                s.undeclare()
+                s.undeclare()  # type: ignore[no-untyped-call]  # zenoh leaves it untyped
             except Exception:
                 log.debug("undeclare failed", exc_info=True)

@@ -1,8 +1,13 @@
-"""The simulator's referee: watches the game, ends it on the time limit, writes the result.
+"""The simulator's referee: watches the game, ends it, writes the result.
 
 Capture is announced by the robots themselves (the pursuer or evader that measures
 d <= r_s); the referee records who announced it and checks it against ground truth
-(``true_distance_m``). It announces a time-out as ``world/0``.
+(``true_distance_m``). It announces, as ``world/0``, a time-out and, in an exploration-only
+game (``game.evader_policy = none``: no evader), the end of exploration once the team's map
+covers ``game.explore_target`` of the building (reason ``explored``).
+
+It also scores the team's map against the world's true map (:mod:`sim_agent.world.coverage`):
+the explored fraction at the end and when sim time first reaches each of :data:`MARKS_S`.
 """
 
 from __future__ import annotations
@@ -14,11 +19,15 @@ from typing import Any
 
 import agent
 from agent.config import Config
-from agent.protocol.messages import GameOver, Message, RobotState
+from agent.protocol.messages import GameOver, MapUpdate, Message, RobotState
 from agent.types import RobotId, Role
+from sim_agent.world.coverage import CoverageScorer, free_area
+from sim_agent.world.scenario import exploration_only
 from sim_agent.world.simulator import World
 
 REFEREE = RobotId(Role.WORLD, 0)
+MARKS_S = (30.0, 60.0, 120.0, 300.0)  # sim times of the explored_fraction_at snapshots (issue 12)
+EXPLORED = "explored"  # GameOver reason: an exploration-only game reached game.explore_target
 
 
 @dataclass(slots=True)
@@ -40,6 +49,14 @@ class GameResult:
     seed: int
     map: str
     pursuers: int
+    prior_map: str | None = None
+    """The map the pursuers were given (``game.prior_map``), None: they started blank."""
+    explored_fraction: float = 0.0
+    """Share of the world's reachable free area the team's map marks free, at the end."""
+    explored_fraction_at: dict[str, float | None] = field(default_factory=dict)
+    """The same when sim time first reached 30, 60, 120, 300 s (keys "30"...; None: not reached)."""
+    explore_time_s: float | None = None
+    """Exploration-only game: sim time the explored fraction reached the target (None: never)."""
     version: str = agent.__version__
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -48,6 +65,10 @@ class GameResult:
 
     def write(self, path: str | Path) -> None:
         Path(path).write_text(self.to_json() + "\n")
+
+
+def _mark_key(t_s: float) -> str:
+    return f"{t_s:g}"
 
 
 class Referee:
@@ -60,20 +81,42 @@ class Referee:
         self.over: GameOver | None = None
         self.true_distance_m: float | None = None
         self.phases: dict[RobotId, str] = {}
+        self.explore = exploration_only(config)
+        starts = [(r.pose.x_m, r.pose.y_m) for r in world.robots.values()]
+        truth = free_area(world.grid, starts, config.robot.radius_m, world.clearance)
+        self.coverage = CoverageScorer(truth)
+        self.fraction_at: dict[str, float | None] = {_mark_key(t): None for t in MARKS_S}
+        self.explore_time_s: float | None = None
 
     def observe(self, msgs: list[Message]) -> None:
-        """Note robots' phases and the first game-over announcement."""
+        """Note robots' phases, the pursuers' maps and the first game-over announcement."""
         for m in msgs:
             if isinstance(m, RobotState):
                 self.phases[m.sender] = m.phase
+            elif isinstance(m, MapUpdate):
+                if m.sender.role is Role.PURSUER:
+                    self.coverage.update(m)
             elif isinstance(m, GameOver) and self.over is None:
                 self.over = m
                 self.true_distance_m = self._true_distance(m.captured_by)
 
-    def check_time(self) -> GameOver | None:
-        """A time-out announcement once sim time reaches the limit (and nothing else ended it)."""
-        if self.over is None and self.world.time_s >= self.config.game.max_time_s:
-            self.over = GameOver(REFEREE, self.world.time_s, "timeout")
+    def check(self) -> GameOver | None:
+        """The world's own announcement after a world step, if any: exploration reached
+        ``game.explore_target`` (exploration-only games) or the time limit; also takes the
+        explored-fraction snapshots due at this sim time. Call once per cycle."""
+        t = self.world.time_s
+        for mark in MARKS_S:
+            key = _mark_key(mark)
+            if t >= mark and self.fraction_at[key] is None and self.over is None:
+                self.fraction_at[key] = round(self.coverage.fraction(), 4)
+        if self.over is not None:
+            return None
+        if self.explore and self.coverage.fraction() >= self.config.game.explore_target:
+            self.explore_time_s = round(t, 3)
+            self.over = GameOver(REFEREE, t, EXPLORED)
+            return self.over
+        if t >= self.config.game.max_time_s:
+            self.over = GameOver(REFEREE, t, "timeout")
             return self.over
         return None
 
@@ -104,4 +147,8 @@ class Referee:
             seed=self.config.sim.seed,
             map=self.map_name,
             pursuers=sum(1 for r in w.robots if r.role is Role.PURSUER),
+            prior_map=self.config.game.prior_map,
+            explored_fraction=round(self.coverage.fraction(), 4),
+            explored_fraction_at=dict(self.fraction_at),
+            explore_time_s=self.explore_time_s,
         )

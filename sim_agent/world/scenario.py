@@ -3,7 +3,8 @@
 Pursuers start at the map's ``RobotHome`` cairns labelled ``pursuer<N>`` when present (the
 team's known start poses), otherwise in a seeded cluster 1 m apart around one free point.
 The evader always starts at a seeded free point far from the pursuers (at least half of the
-largest path distance), so the team has to search for it.
+largest path distance), so the team has to search for it. An exploration-only game
+(``game.evader_policy = none``) has no evader.
 """
 
 from __future__ import annotations
@@ -12,14 +13,28 @@ import math
 
 import numpy as np
 
+from agent.config import Config, EvaderPolicy
 from agent.maps.grid import OccupancyGrid
 from agent.maps.planning import PlanningGrid, build_planning_grid
 from agent.types import Pose2, RobotId, Role
 
 
-def team(n_pursuers: int) -> list[RobotId]:
-    """The default team: pursuers 1..n and evader 0."""
-    return [RobotId(Role.PURSUER, i) for i in range(1, n_pursuers + 1)] + [RobotId(Role.EVADER, 0)]
+def team(n_pursuers: int, evader: bool = True) -> list[RobotId]:
+    """The default team: pursuers 1..n and evader 0 (none when ``evader`` is False)."""
+    pursuers = [RobotId(Role.PURSUER, i) for i in range(1, n_pursuers + 1)]
+    return pursuers + ([RobotId(Role.EVADER, 0)] if evader else [])
+
+
+def exploration_only(config: Config) -> bool:
+    """True for a game without an evader (``game.evader_policy = none``), ended by exploration
+    or the time limit."""
+    return config.game.evader_policy == EvaderPolicy.NONE
+
+
+def game_team(config: Config) -> list[RobotId]:
+    """The robots of a configured game: ``sim.pursuers`` pursuers, and the evader unless the
+    game is exploration-only."""
+    return team(config.sim.pursuers, evader=not exploration_only(config))
 
 
 def start_poses(
@@ -50,8 +65,8 @@ def start_poses(
     for r in robots:
         if r.role is Role.EVADER:
             node = int(rng.choice(far))
-            x, y = planner.node_xy(node)
-            poses[r] = Pose2(float(x), float(y), float(rng.uniform(-math.pi, math.pi)))
+            ex, ey = planner.node_xy(node)
+            poses[r] = Pose2(float(ex), float(ey), float(rng.uniform(-math.pi, math.pi)))
             far = far[far != node]
     return poses
 

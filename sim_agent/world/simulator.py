@@ -246,7 +246,7 @@ class World:
         n = s.laser_beams
         a0 = -s.laser_fov_rad / 2.0
         inc = s.laser_fov_rad / (n - 1)
-        angles = r.pose.theta_rad + a0 + inc * np.arange(n)
+        angles: NDArray[np.float64] = r.pose.theta_rad + a0 + inc * np.arange(n, dtype=np.float64)
         ranges = self.cast(r.pose.x_m, r.pose.y_m, angles, s.laser_max_range_m, exclude=rid)
         hit = ranges < s.laser_max_range_m
         noisy = ranges + s.laser_noise_m * self.rng.standard_normal(n)
@@ -294,8 +294,10 @@ class World:
         # beams that skimmed more dilated walls than we looked at: march them finely
         rest = ~has & valid[:, -1]
         if rest.any():
-            fine = np.arange(0.25 * res, max_range_m, 0.25 * res)
-            far = self._first_hit(x, y, c[rest], s[rest], np.broadcast_to(fine, (int(rest.sum()), len(fine))))
+            fine_ts = np.arange(0.25 * res, max_range_m, 0.25 * res)
+            far = self._first_hit(
+                x, y, c[rest], s[rest], np.broadcast_to(fine_ts, (int(rest.sum()), len(fine_ts)))
+            )
             ranges[rest] = np.where(np.isfinite(far), far, max_range_m)
         ranges = np.minimum(ranges, max_range_m)
         for oid, o in self.robots.items():
