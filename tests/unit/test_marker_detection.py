@@ -652,10 +652,11 @@ def test_bench_scores_true_and_false_positives() -> None:
 def test_bench_game_mode_scores_every_frame_and_leaves_the_game_unchanged() -> None:
     """``bench_camera --games``: the timed, scoring detector does not change the game; every
     frame of both pursuers is scored, and the evader is seen in some of them."""
-    args = argparse.Namespace(pursuers=2, distractors=None, map="corridor", max_time=20.0, prior_map="corridor",
-                              localization="truth")
+    args = argparse.Namespace(pursuers=2, distractors=None, map="corridor", max_time=20.0,
+                              prior_map="corridor", localization="truth")
     run = bench_camera.play_game(0, args, bench_camera.Scoring(0.5, math.radians(3.0), 8.0))
-    cfg = load_config(None, sim={"seed": 0, "detector": "camera"}, game={"max_time_s": 20.0, "prior_map": "corridor"})
+    game = {"max_time_s": 20.0, "prior_map": "corridor"}  # the detector's test, on the known map
+    cfg = load_config(None, sim={"seed": 0, "detector": "camera"}, game=game)
     plain = asdict(LockstepGame(cfg).run())
     assert run.sim_time_s == plain["sim_time_s"] and run.capture_time_s == plain["capture_time_s"]
     assert len(run.outcomes) >= 2 * 0.9 * run.sim_time_s / cfg.sim.camera_period_s
