@@ -3,6 +3,7 @@ belief carried across rebuilds, and the mapper that keeps thin walls."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -43,7 +44,7 @@ def path_distance_to(path: tuple[tuple[float, float], ...], start: tuple[float, 
     rows, cols = np.nonzero(occupied)
     walls = np.column_stack(((cols + 0.5) * RES, (rows + 0.5) * RES))
     pts = np.asarray((start, *path))
-    samples = np.concatenate([np.linspace(a, b, 20) for a, b in zip(pts[:-1], pts[1:], strict=True)])
+    samples = np.concatenate([np.linspace(a, b, 20) for a, b in itertools.pairwise(pts)])
     d = np.hypot(samples[:, None, 0] - walls[None, :, 0], samples[:, None, 1] - walls[None, :, 1])
     return float(d.min())
 
