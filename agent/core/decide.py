@@ -17,7 +17,6 @@ from agent.coordination import evasion, policies, pursuit
 from agent.core.fold import uses_cycles
 from agent.core.state import AgentState
 from agent.estimation import belief as bel
-from agent.estimation.belief import Belief
 from agent.navigation import move
 from agent.navigation.limit_cycle import Mover
 from agent.navigation.move import Neighbour
@@ -61,10 +60,11 @@ def _team(state: AgentState) -> dict[RobotId, Point]:
     return team
 
 
-def _velocity(state: AgentState, belief: Belief, now: float) -> Point:
+def _velocity(state: AgentState, now: float) -> Point:
     """The evader's estimated velocity while its last detection is recent, else zero (m/s)."""
-    fresh = now - belief.detected_s < state.ctx.team.velocity_fresh_s
-    return belief.velocity if fresh else (0.0, 0.0)
+    est = state.evader
+    fresh = now - est.detected_s < state.ctx.team.velocity_fresh_s
+    return est.velocity if fresh else (0.0, 0.0)
 
 
 def _mover(p: RobotState) -> Mover:
@@ -86,7 +86,7 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
     ctx, pose, belief = state.ctx, state.pose, state.belief
     assert pose is not None and belief is not None
     g, timing = ctx.config.game, ctx.team
-    tracking = belief.detected_s >= now - g.sighting_timeout_s
+    tracking = state.evader.detected_s >= now - g.sighting_timeout_s
     team = _team(state)
     prev = state.decision
     period = timing.decide_s if tracking else timing.search_decide_s
@@ -101,7 +101,7 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
         predicted = bel.predict(state.world.cells, belief.p, now + g.period_s - belief.stamp_s)
         decision = policies.decide(
             g, state.world.cells, predicted, team, ctx.me,
-            tracking=tracking, velocity=_velocity(state, belief, now), previous=prev,
+            tracking=tracking, velocity=_velocity(state, now), previous=prev,
             heading_rad=pose.theta_rad, planner=state.world.planner,
         )
         decided_s = now
@@ -109,7 +109,7 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
         # a new camera frame: the symmetric random walk does not move the belief's mode, so
         # q* comes from the posterior
         assert prev is not None
-        decision = policies.follow(prev, state.world.cells, belief.p, team, g, _velocity(state, belief, now))
+        decision = policies.follow(prev, state.world.cells, belief.p, team, g, _velocity(state, now))
     assert decision is not None
     state = replace(
         state, decision=decision, decided_s=decided_s, decision_stamp_s=belief.stamp_s,

@@ -226,8 +226,13 @@ def fold_belief(state: AgentState, frames: list[Frame], reports: list[EvaderRepo
     reports wait for the next tick, so every pursuer folds the same frames."""
     if state.belief is None:
         return state
-    belief = bel.fold(state.world.cells, state.belief, [*state.pending, *frames])
-    return replace(state, belief=belief, pending=tuple(report_frame(r) for r in reports))
+    folded = [*state.pending, *frames]
+    belief = bel.fold(state.world.cells, state.belief, folded)
+    seen = [(f.stamp_s, f.position) for f in bel.in_order(folded) if f.position is not None]
+    return replace(
+        state, belief=belief, evader=evader.track(state.evader, seen),
+        pending=tuple(report_frame(r) for r in reports),
+    )
 
 
 def fresh_peers(peers: Peers, now: float, stale_s: float) -> Peers:

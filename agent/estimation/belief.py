@@ -19,8 +19,9 @@ The paper's eq. (4)-(5) restricted to the evader part (the map is known here):
   with a ray cast on a 0.1 m occlusion grid, see :func:`footprint`); a detection multiplies
   the belief by a Gaussian around the reported position (covariance + cell size) plus a small
   floor for false alarms.
-* **Velocity** (the v^e of the evader state, eq. 3): smoothed finite differences of
-  successive detections, for the policies' prediction of where the evader will be (ours).
+The evader's kinematic state (its last detection and velocity, the v^e of eq. 3) is the one
+evader estimate of :mod:`agent.estimation.evader`, tracked from the same frames in the same
+order (:func:`in_order`).
 
 Everything is vectorised numpy/scipy on a few thousand cells: a prediction is one sparse
 mat-vec (~20 us), a footprint a few thousand array look-ups (~50 us).
@@ -49,8 +50,6 @@ MISS_PROBABILITY = 0.1
 FALSE_ALARM_FLOOR = 1e-5
 DETECTION_SIGMA_M = 0.25
 STEP_S = 0.2
-VELOCITY_GAIN = 0.25
-VELOCITY_GAP_S = 1.5
 RAY_STEP_RAD = 0.06
 RAY_SAMPLE = 1.5  # occlusion cells between samples: walls are at least 2 cells thick across
 OCCLUSION_M = 0.1
@@ -194,18 +193,11 @@ def _occlusion_grid(
 
 @dataclass(frozen=True, slots=True)
 class Belief:
-    """The team's evader belief at ``stamp_s`` (s), its latest detection, and the evader's
-    velocity (m/s) estimated from successive detections (the v^e of the paper's evader state
-    x^e = [q^e, v^e, w^e], eq. 3; zero after a gap of :data:`VELOCITY_GAP_S`).
-
-    ``p`` is a read-only probability vector over the free cells of a :class:`BeliefGrid`.
-    """
+    """The team's evader belief at ``stamp_s`` (s): ``p`` is a read-only probability vector
+    over the free cells of a :class:`BeliefGrid`."""
 
     p: NDArray[np.float64]
     stamp_s: float
-    detected_s: float = -math.inf
-    detected_at: Point | None = None
-    velocity: Point = (0.0, 0.0)
 
 
 def uniform(bg: BeliefGrid, stamp_s: float = 0.0) -> Belief:
@@ -380,34 +372,24 @@ def fold(bg: BeliefGrid, belief: Belief, frames: list[Frame]) -> Belief:
     if not frames:
         return belief
     p, stamp = belief.p, belief.stamp_s
-    det_s, det_at, vel = belief.detected_s, belief.detected_at, belief.velocity
-    for f in sorted(frames, key=lambda f: (f.stamp_s, f.observer, f.pan_rad)):
+    for f in in_order(frames):
         if f.stamp_s > stamp:
             p, stamp = predict(bg, p, f.stamp_s - stamp), f.stamp_s
         if f.position is not None:
             p = observe_detection(bg, p, f.position, f.covariance)
-            if f.stamp_s > det_s:
-                vel = _velocity(vel, det_at, det_s, f.position, f.stamp_s)
-                det_s, det_at = f.stamp_s, f.position
         else:
             seen = f.seen if f.seen is not None else frame_footprint(bg, f)
             if f.bearing_rad is not None:
                 p = observe_bearing(bg, p, seen, f.observer[:2], f.bearing_rad, f.sigma_bearing_rad)
             else:
                 p = observe_empty(bg, p, seen)
-    return Belief(_frozen(np.array(p)), stamp, det_s, det_at, vel)
+    return Belief(_frozen(np.array(p)), stamp)
 
 
-def _velocity(vel: Point, before: Point | None, before_s: float, now: Point, now_s: float) -> Point:
-    """Exponentially smoothed finite difference of two detections (m/s; ours)."""
-    dt = now_s - before_s
-    if before is None or dt > VELOCITY_GAP_S:
-        return 0.0, 0.0
-    a = VELOCITY_GAIN
-    return (
-        (1.0 - a) * vel[0] + a * (now[0] - before[0]) / dt,
-        (1.0 - a) * vel[1] + a * (now[1] - before[1]) / dt,
-    )
+def in_order(frames: list[Frame]) -> list[Frame]:
+    """Frames in the order they are folded: by stamp, then observer and pan (so the result
+    depends only on the set of frames)."""
+    return sorted(frames, key=lambda f: (f.stamp_s, f.observer, f.pan_rad))
 
 
 # ---------------------------------------------------------------- reading the belief

@@ -1,17 +1,23 @@
-"""The evader estimate: where the evader was last detected, by whom, when, how sure.
+"""The evader estimate: the one place the agent keeps the evader's state (eq. 3's x^e).
 
-The latest marker sighting in the team frame (own detections at once, teammates' reports as
-they arrive, newest stamp wins) with its covariance (m^2, row-major). The belief grid
-(:mod:`agent.estimation.belief`) carries the probability of where the evader is now and the
-velocity the policies predict with.
+Two parts, updated from the same reports: the latest sighting in the team frame (own
+detections at once, teammates' reports as they arrive, newest stamp wins) with its covariance
+(m^2, row-major) and observer, for capture and for pointing the camera; and the track the
+policies predict with, folded in the belief's frame order (:func:`track`): the last detection
+and the velocity v^e from successive detections (exponentially smoothed finite differences,
+zero after a gap of :data:`VELOCITY_GAP_S`; ours). The belief grid
+(:mod:`agent.estimation.belief`) carries the probability of where the evader is now.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from agent.types import Point, RobotId
+
+VELOCITY_GAIN = 0.25  # smoothing of the finite differences: about four detections' memory
+VELOCITY_GAP_S = 1.5  # detections farther apart than this say nothing of the velocity
 
 
 @dataclass(frozen=True, slots=True)
@@ -22,6 +28,9 @@ class EvaderEstimate:
     stamp_s: float = -math.inf
     observer: RobotId | None = None
     covariance: tuple[float, float, float, float] | None = None
+    detected_s: float = -math.inf  # the track: the last detection folded (time order) ...
+    detected_at: Point | None = None
+    velocity: Point = (0.0, 0.0)  # ... and the velocity estimated from the detections (m/s)
 
     def seen_by(self, me: RobotId, now: float, within_s: float) -> Point | None:
         """The position when ``me`` saw the evader within ``within_s`` of ``now``, else None."""
@@ -42,4 +51,29 @@ def sighted(
     same stamp does not replace the one held, as for teammates' reports)."""
     if est.position is not None and (stamp_s < est.stamp_s or (newer_only and stamp_s == est.stamp_s)):
         return est
-    return EvaderEstimate(position, stamp_s, observer, covariance)
+    return replace(est, position=position, stamp_s=stamp_s, observer=observer, covariance=covariance)
+
+
+def track(est: EvaderEstimate, detections: list[tuple[float, Point]]) -> EvaderEstimate:
+    """The track after detections (stamp s, position m) in fold order; a detection no newer
+    than the last one is left out."""
+    det_s, det_at, vel = est.detected_s, est.detected_at, est.velocity
+    for stamp_s, pos in detections:
+        if stamp_s > det_s:
+            vel = _velocity(vel, det_at, det_s, pos, stamp_s)
+            det_s, det_at = stamp_s, pos
+    if det_s == est.detected_s:
+        return est
+    return replace(est, detected_s=det_s, detected_at=det_at, velocity=vel)
+
+
+def _velocity(vel: Point, before: Point | None, before_s: float, now: Point, now_s: float) -> Point:
+    """Exponentially smoothed finite difference of two detections (m/s)."""
+    dt = now_s - before_s
+    if before is None or dt > VELOCITY_GAP_S:
+        return 0.0, 0.0
+    a = VELOCITY_GAIN
+    return (
+        (1.0 - a) * vel[0] + a * (now[0] - before[0]) / dt,
+        (1.0 - a) * vel[1] + a * (now[1] - before[1]) / dt,
+    )

@@ -1,7 +1,9 @@
 """Pursuit-policy benchmark: ``python -m sim_agent.benchmarks.games``.
 
 Plays seeded lock-step games (world and agents in one process, bit-for-bit reproducible per
-seed) on every core and compares the pursuit policies of ``config.game.policy``:
+seed) on every core and compares the pursuit policies of ``config.game.policy`` on known maps
+(every pursuer is given the world's map, ``game.prior_map``; the paper's blank-map games are
+:mod:`sim_agent.benchmarks.blank_maps`):
 
   * default: the default scenario (built-in corridor map, 2 pursuers, limit-cycle evader),
     ``--games`` seeds per policy (100 by default);
@@ -68,7 +70,7 @@ def play(setup: Setup, map_spec: str, seed: int, max_time_s: float) -> Row:
     cfg = load_config(
         None,
         sim={"seed": seed, "pursuers": setup.pursuers},
-        game={"map": map_spec, "max_time_s": max_time_s, "policy": setup.policy,
+        game={"map": map_spec, "prior_map": map_spec, "max_time_s": max_time_s, "policy": setup.policy,
               "evader_policy": setup.evader},
     )
     t0 = time.perf_counter()

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from agent.estimation import belief as bel
+from agent.estimation import evader
 from agent.estimation.belief import Frame
+from agent.estimation.evader import EvaderEstimate
 from agent.maps.loader import load_map
 from agent.maps.planning import build_planning_grid
 
@@ -87,19 +89,22 @@ def test_fold_is_independent_of_arrival_order_and_of_who_cast_the_footprint() ->
     a = bel.fold(CELLS, start, [f1, f2, f3])
     b = bel.fold(CELLS, start, [f3, f2, cast])
     assert np.array_equal(a.p, b.p)
-    assert a.stamp_s == 0.4 and a.detected_s == 0.4 and a.detected_at == (15.0, 7.0)
-    assert not a.p.flags.writeable
+    assert a.stamp_s == 0.4 and not a.p.flags.writeable
+    order = [(f.stamp_s, f.position) for f in bel.in_order([f3, f2, cast]) if f.position is not None]
+    est = evader.track(EvaderEstimate(), order)
+    assert est.detected_s == 0.4 and est.detected_at == (15.0, 7.0)
 
 
 def test_velocity_from_successive_detections() -> None:
     """Detections 0.2 s apart moving 0.08 m each give a velocity of about 0.4 m/s; a long gap
     resets it."""
-    b = bel.uniform(CELLS)
+    est = EvaderEstimate()
     for k in range(20):
-        b = bel.fold(CELLS, b, [Frame(0.2 * (k + 1), (3.0, 7.0, 0.0), 0.0, 1.0, 8.0, (6.0 + 0.08 * k, 7.0))])
-    assert b.velocity[0] == pytest.approx(0.4, abs=0.02) and abs(b.velocity[1]) < 1e-9
-    b = bel.fold(CELLS, b, [Frame(10.0, (3.0, 7.0, 0.0), 0.0, 1.0, 8.0, (9.0, 7.0))])
-    assert b.velocity == (0.0, 0.0)
+        est = evader.track(est, [(0.2 * (k + 1), (6.0 + 0.08 * k, 7.0))])
+    assert est.velocity[0] == pytest.approx(0.4, abs=0.02) and abs(est.velocity[1]) < 1e-9
+    est = evader.track(est, [(10.0, (9.0, 7.0))])
+    assert est.velocity == (0.0, 0.0)
+    assert evader.track(est, [(9.0, (1.0, 1.0))]) is est  # an older detection changes nothing
 
 
 def test_modes_are_spread_apart() -> None:
