@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--save-map",
         type=Path,
         metavar="PATH.yaml",
-        help="when the agent stops, write its SLAM team map (own map merged with the ones its "
+        help="when the agent stops, write its team map (own map merged with the ones its "
         "teammates shared) as a ROS map, PATH.yaml + PATH.pgm; with --sim every pursuer writes "
         "PATH.pursuerN.yaml",
     )

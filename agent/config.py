@@ -97,6 +97,10 @@ class GameConfig:
     map: str = "corridor"  # the simulated world's building (--map); never read in robot mode
     prior_map: str | None = None  # a map the pursuers are given (--prior-map); None: blank maps
     explore_target: float = 0.9  # exploration-only games end at this explored fraction
+    # the game's area, [x0, y0, x1, y1] in the team frame (m): the building's extent, where the
+    # evader can be and plans may go on a blank map; left out, it grows with the team map (the
+    # simulator sets it to the world map's extent)
+    area_m: tuple[float, float, float, float] | None = None
     capture_radius_m: float = 0.8
     max_time_s: float = 300.0
     pursuer_speed_mps: float = 0.5
@@ -222,6 +226,9 @@ def _key_types(cls: type) -> dict[str, tuple[type, ...]]:
 
 
 def _accepts(kind: type, value: Any) -> bool:
+    if typing.get_origin(kind) is tuple:  # a fixed-length tuple of floats: a TOML array
+        n = len(typing.get_args(kind))
+        return isinstance(value, (list, tuple)) and len(value) == n and all(_accepts(float, v) for v in value)
     if kind is float:
         return isinstance(value, (int, float)) and not isinstance(value, bool)
     if kind in (int, str):
@@ -239,6 +246,8 @@ def _build(cls: type, table: dict[str, Any], where: str) -> Any:
         if kind is None:
             expected = " or ".join(t.__name__ for t in known[key])
             raise ConfigError(f"{where}.{key}: expected {expected}, got {value!r}")
+        if typing.get_origin(kind) is tuple:
+            value = tuple(float(v) for v in value)
         kwargs[key] = float(value) if kind is float else value
     return cls(**kwargs)
 
@@ -316,6 +325,10 @@ def validate(cfg: Config) -> Config:
         (0 < g.evader_speed_mps <= r.max_v_mps, "game.evader_speed_mps must be in (0, robot.max_v_mps]"),
         (0.01 <= g.period_s <= 1.0, "game.period_s must be in [0.01, 1] s"),
         (0.0 < g.explore_target <= 1.0, "game.explore_target must be in (0, 1]"),
+        (
+            g.area_m is None or (g.area_m[2] > g.area_m[0] and g.area_m[3] > g.area_m[1]),
+            "game.area_m must be [x0, y0, x1, y1] with x1 > x0 and y1 > y0 (m)",
+        ),
         (g.policy in PURSUIT_POLICIES, f"game.policy must be one of {', '.join(PURSUIT_POLICIES)}"),
         (
             g.evader_policy in EVADER_POLICIES,

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 
 def save_team_map(state: AgentState, yaml_path: Path) -> Path | None:
-    """Write the agent's SLAM team map (its own merged with its teammates') as a ROS map
+    """Write the agent's team map (its own merged with its teammates') as a ROS map
     (``.yaml`` + ``.pgm``); None when the agent ran without SLAM."""
     merged = team_map(state)
     if merged is None:
@@ -40,7 +40,7 @@ def save_team_map(state: AgentState, yaml_path: Path) -> Path | None:
     yaml_path.parent.mkdir(parents=True, exist_ok=True)
     me = state.ctx.me
     out = save_ros_map(to_occupancy_grid(merged, name=f"{me.role.value}{me.number}"), yaml_path)
-    log.warning("%s: SLAM team map written to %s", me, out)
+    log.warning("%s: team map written to %s", me, out)
     return out
 
 

@@ -97,12 +97,35 @@ def aligned(grid: LogOddsGrid, step_m: float) -> LogOddsGrid:
     return LogOddsGrid(data, res, grid.origin_x_m - left * res, grid.origin_y_m - down * res)
 
 
+def fitted(grid: LogOddsGrid, area_m: tuple[float, float, float, float], step_m: float) -> LogOddsGrid:
+    """``grid`` cut or padded (unknown) to the game's area, the area's corners snapped outward to
+    multiples of ``step_m`` (the belief cells' lattice)."""
+    res = grid.resolution_m
+    x0 = math.floor(area_m[0] / step_m + 1e-9) * step_m
+    y0 = math.floor(area_m[1] / step_m + 1e-9) * step_m
+    w = round((math.ceil(area_m[2] / step_m - 1e-9) * step_m - x0) / res)
+    h = round((math.ceil(area_m[3] / step_m - 1e-9) * step_m - y0) / res)
+    out = np.zeros((h, w), dtype=np.float32)
+    dc = round((grid.origin_x_m - x0) / res)
+    dr = round((grid.origin_y_m - y0) / res)
+    gh, gw = grid.logodds.shape
+    r0, c0 = max(0, dr), max(0, dc)
+    r1, c1 = min(h, dr + gh), min(w, dc + gw)
+    if r1 > r0 and c1 > c0:
+        out[r0:r1, c0:c1] = grid.logodds[r0 - dr : r1 - dr, c0 - dc : c1 - dc]
+    out.flags.writeable = False
+    return LogOddsGrid(out, res, x0, y0)
+
+
 def build(team: LogOddsGrid, config: Config, seeds: list[Point], now: float, sources: tuple[object, ...] = (),
           maps: MapConfig | None = None) -> KnownMap:
-    """The structure of the team map ``team`` (log-odds), reachable from ``seeds``."""
+    """The structure of the team map ``team`` (log-odds), reachable from ``seeds``, inside the
+    game's area when one is configured."""
     m = maps or MapConfig()
     g = config.game
-    occ = to_occupancy_grid(aligned(team, bel.CELL_M), name="team")
+    area = g.area_m
+    lattice = fitted(team, area, bel.CELL_M) if area is not None else aligned(team, bel.CELL_M)
+    occ = to_occupancy_grid(lattice, name="team")
     planner = build_planning_grid(
         occ, config.robot.radius_m, g.clearance_margin_m, g.planning_resolution_m, seeds=seeds,
         unknown_cost=m.unknown_cost,
@@ -113,8 +136,9 @@ def build(team: LogOddsGrid, config: Config, seeds: list[Point], now: float, sou
 
 def blank(config: Config, seeds: list[Point], grid: GridConfig | None = None,
           maps: MapConfig | None = None) -> KnownMap:
-    """Nothing known yet: an unknown square of ``blank_size_m`` round each start (the team's
-    configured start poses), on the team's lattice."""
+    """Nothing known yet: the game's area all unknown, or (no area configured) an unknown
+    square of ``blank_size_m`` round each start (the team's configured start poses), on the
+    team's lattice."""
     m = maps or MapConfig()
     gcfg = grid or GridConfig()
     res = gcfg.resolution_m

@@ -210,9 +210,12 @@ def transfer(old: BeliefGrid, new: BeliefGrid, p: NDArray[np.float64]) -> NDArra
 
     Both grids must lie on one lattice (origins on multiples of the cell size, as
     :mod:`agent.core.mapping` builds them). A cell in both keeps its mass; a cell that left
-    the belief (now a wall, or cut off from the team) loses it: the evader cannot be there;
-    a cell that joined (unexplored space the map now reaches) gets the mean mass of the
-    cells kept, as the uniform prior over unexplored space would; then it is renormalised."""
+    the belief (now a wall, or cut off from the team) hands its mass to the nearest cell kept:
+    the evader cannot be there, but it may be just behind (a door seen closed, or the evader
+    itself mapped in a doorway, seals a room: its mass waits at the door, and a pursuer that
+    goes to look re-opens it); a cell that joined (unexplored space the map now reaches) gets
+    the mean mass of the cells kept, as the uniform prior over unexplored space would; then
+    it is renormalised."""
     res = old.resolution_m
     dc = round((old.origin_x_m - new.origin_x_m) / res)
     dr = round((old.origin_y_m - new.origin_y_m) / res)
@@ -229,7 +232,20 @@ def transfer(old: BeliefGrid, new: BeliefGrid, p: NDArray[np.float64]) -> NDArra
     joined[target[kept]] = False
     if joined.any():
         out[joined] = float(p[kept].mean()) if kept.any() else 1.0 / new.n_nodes
+    if (~kept).any():  # left cells: their mass to the nearest cell kept (the door that closed)
+        gone = np.flatnonzero(~kept)
+        xs, ys = _block_centres(old, old.cell_of_node[gone])
+        near = [new.node_at(x, y) for x, y in zip(xs.tolist(), ys.tolist(), strict=True)]
+        np.add.at(out, np.asarray(near, dtype=np.int64), p[gone])
     return _frozen(_normalised(new, out))
+
+
+def _block_centres(
+    bg: BeliefGrid, cells: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Centres (m) of grid cells given as flat indices."""
+    r, c = np.divmod(cells, bg.shape[1])
+    return bg.origin_x_m + (c + 0.5) * bg.resolution_m, bg.origin_y_m + (r + 0.5) * bg.resolution_m
 
 
 def _frozen(a: NDArray[np.float64]) -> NDArray[np.float64]:

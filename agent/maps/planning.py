@@ -133,6 +133,26 @@ class PlanningGrid:
         return bool(self.traversable[row.astype(np.intp), col.astype(np.intp)].all())
 
 
+SEED_REACH_CELLS = 4  # a seed closer to a wall than radius + margin grows from a cell this near
+
+
+def _nearest_set(mask: NDArray[np.bool_], row: int, col: int) -> tuple[int, int]:
+    """(row, col) itself when set in ``mask``, else the nearest set cell within
+    :data:`SEED_REACH_CELLS` (a robot standing close to a wall is still in the building's
+    open space); (row, col) when none is."""
+    h, w = mask.shape
+    if not (0 <= row < h and 0 <= col < w) or mask[row, col]:
+        return row, col
+    k = SEED_REACH_CELLS
+    r0, c0 = max(0, row - k), max(0, col - k)
+    win = mask[r0 : row + k + 1, c0 : col + k + 1]
+    rr, cc = np.nonzero(win)
+    if len(rr) == 0:
+        return row, col
+    i = int(np.argmin((rr + r0 - row) ** 2 + (cc + c0 - col) ** 2))
+    return int(rr[i] + r0), int(cc[i] + c0)
+
+
 def build_planning_grid(
     grid: OccupancyGrid,
     robot_radius_m: float,
@@ -162,7 +182,8 @@ def build_planning_grid(
     reach = largest_interior_component(trav)
     if seeds:
         comps = [
-            component_at(trav, int((y - grid.origin_y_m) / res), int((x - grid.origin_x_m) / res))
+            component_at(trav, *_nearest_set(trav, int((y - grid.origin_y_m) / res),
+                                             int((x - grid.origin_x_m) / res)))
             for x, y in seeds
         ]
         seeded = np.logical_or.reduce(comps)

@@ -33,6 +33,7 @@ from agent.types import RobotId, Role
 from agent.wiring import Drivers, RunMode, agent_map, build_runner
 from sim_agent.drivers.sensor_frames import FrameError, SensorFrame, decode_frame, encode_command
 from sim_agent.drivers.simulated import RobotIO, SimBase, SimCamera, SimLaser
+from sim_agent.world import scenario
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +80,7 @@ def run_sim_agent(
     )
     bus = ZenohBus(session, game, me)
     world_grid = load_map(config.game.map, config.sim.map_resolution_m)
+    config = scenario.with_game_area(config, world_grid)
     grid = agent_map(config, me, world_grid)
     runner: AgentRunner | None = None
     clock = SimClock(config.sim.speed)

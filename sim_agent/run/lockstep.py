@@ -75,8 +75,9 @@ class LockstepGame:
         viz: Visualizer | None = None,
         world_viz: Callable[[World], None] | None = None,
     ) -> None:
-        self.config = config
         self.grid = load_map(config.game.map, config.sim.map_resolution_m)
+        config = scenario.with_game_area(config, self.grid)
+        self.config = config
         self.world, starts = setup_world(config, self.grid)
         self.hub = MemoryHub(config.game.game_id)
         self.referee = Referee(config, self.world, config.game.map)

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from agent.config import Config, EvaderPolicy
+from agent.config import Config, EvaderPolicy, with_overrides
 from agent.maps.grid import OccupancyGrid
 from agent.maps.planning import PlanningGrid, build_planning_grid
 from agent.types import Pose2, RobotId, Role
@@ -29,6 +29,15 @@ def exploration_only(config: Config) -> bool:
     """True for a game without an evader (``game.evader_policy = none``), ended by exploration
     or the time limit."""
     return config.game.evader_policy == EvaderPolicy.NONE
+
+
+def with_game_area(config: Config, grid: OccupancyGrid) -> Config:
+    """The game's area (``game.area_m``): the configured one, else the world map's extent (the
+    building's outline is what an operator tells the team; what is inside, it maps)."""
+    if config.game.area_m is not None:
+        return config
+    area = (grid.origin_x_m, grid.origin_y_m, grid.origin_x_m + grid.width_m, grid.origin_y_m + grid.height_m)
+    return with_overrides(config, "game", area_m=area)
 
 
 def game_team(config: Config) -> list[RobotId]:

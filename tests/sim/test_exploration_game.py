@@ -52,7 +52,10 @@ def test_exploration_game_times_out_and_records_the_marks() -> None:
     result = g.run()
     assert result.reason == "timeout" and result.explore_time_s is None
     at = result.explored_fraction_at
-    assert at["30"] is not None and 0.0 < at["30"] <= result.explored_fraction < 1.0
+    # (a cell seen free can turn unknown again when a later hit lands next to it: a fraction
+    # that is not monotone by a hair)
+    assert at["30"] is not None and 0.0 < at["30"] <= result.explored_fraction + 0.01
+    assert result.explored_fraction < 1.0
     assert at["60"] is None
     assert exit_code(result) == EXIT_TIMEOUT
     assert "not explored to 100%" in summary(result, 1.0)
