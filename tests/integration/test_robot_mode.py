@@ -60,7 +60,7 @@ def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
             emu.url,
             "--laser",
             "mobilesim",
-            "--map",
+            "--prior-map",
             "corridor",
             "--localization",
             "slam",
