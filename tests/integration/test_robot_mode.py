@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,10 +26,12 @@ P1 = RobotId(Role.PURSUER, 1)
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
-    """`pe-agent --role pursuer --id 1 --base socket://... --laser mobilesim` searches without
-    hitting walls, localising by SLAM on the driver's odometry and MobileSim laser; SIGINT
-    leaves the robot stopped with its motors disabled."""
+@pytest.mark.parametrize("prior", [True, False], ids=["prior-map", "blank-map"])
+def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint(prior: bool, tmp_path: Path) -> None:
+    """`pe-agent --role pursuer --id 1 --base socket://... --laser mobilesim` (with
+    ``--prior-map corridor``, or none: the robot starts blank and maps) searches without hitting
+    walls, localising by SLAM on the driver's odometry and MobileSim laser; SIGINT leaves the
+    robot stopped with its motors disabled and (``--save-map``) writes the map it built."""
     cfg = load_config(None)
     grid = load_map("corridor")
     home = grid.pose("pursuer1")
@@ -60,8 +63,9 @@ def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
             emu.url,
             "--laser",
             "mobilesim",
-            "--prior-map",
-            "corridor",
+            *(["--prior-map", "corridor"] if prior else []),
+            "--save-map",
+            str(tmp_path / "map.yaml"),
             "--localization",
             "slam",
             "--no-multicast-scouting",
@@ -89,6 +93,9 @@ def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint() -> None:
             v_after = world.robots[P1].v_mps
         assert v_after == pytest.approx(0.0, abs=1e-6)
         assert not emu.stats().motors_enabled
+        saved = load_map(str(tmp_path / "map.yaml"))
+        free_m2 = float((saved.data == 0).sum()) * saved.resolution_m**2
+        assert free_m2 > 20.0, f"the robot's map holds only {free_m2:.1f} m2 of free space"
     finally:
         if agent.poll() is None:
             agent.kill()
