@@ -8,6 +8,7 @@ views implementing ``BaseDriver``, ``LaserDriver`` and ``CameraDriver``.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,22 +42,30 @@ class SimBase:
 
     def __init__(self, io: RobotIO) -> None:
         self.io = io
+        self._closed = False
 
     @property
     def fault(self) -> str | None:
-        return self.io.fault
+        return "closed" if self._closed else self.io.fault
 
     def command_velocity(self, v_mps: float, w_radps: float) -> None:
+        """As the real driver: a non-finite command is a stop; none after close."""
+        if self._closed:
+            return
+        if not (math.isfinite(v_mps) and math.isfinite(w_radps)):
+            v_mps, w_radps = 0.0, 0.0
         self.io.send_velocity(v_mps, w_radps)
 
     def stop(self) -> None:
-        self.io.send_velocity(0.0, 0.0)
+        if not self._closed:
+            self.io.send_velocity(0.0, 0.0)
 
     def poll(self) -> list[Odometry]:
         return _drain(self.io.odometry)
 
     def close(self) -> None:
         self.stop()
+        self._closed = True
 
 
 class SimLaser:
@@ -64,16 +73,19 @@ class SimLaser:
 
     def __init__(self, io: RobotIO) -> None:
         self.io = io
+        self._closed = False
 
     @property
     def fault(self) -> str | None:
-        return None
+        return "closed" if self._closed else None
 
     def poll(self) -> list[LaserScan]:
-        return _drain(self.io.scans)
+        """New scans; none after close (the stream stops, as the real driver's does)."""
+        scans = _drain(self.io.scans)
+        return [] if self._closed else scans
 
     def close(self) -> None:
-        return None
+        self._closed = True
 
 
 class SimCamera:

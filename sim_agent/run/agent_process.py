@@ -149,12 +149,16 @@ class SimClock:
         self.speed = speed
         self._sim_s = 0.0
         self._wall_s = time.monotonic()
+        self._last_s = 0.0
 
     def frame(self, sim_s: float) -> None:
         self._sim_s, self._wall_s = sim_s, time.monotonic()
 
     def now(self) -> float:
-        return self._sim_s + (time.monotonic() - self._wall_s) * self.speed
+        """Never less than a time already handed out (a late frame does not turn it back)."""
+        t = max(self._last_s, self._sim_s + (time.monotonic() - self._wall_s) * self.speed)
+        self._last_s = t
+        return t
 
 
 def _open_drivers(

@@ -117,7 +117,10 @@ class World:
     def command(self, rid: RobotId, v_mps: float, w_radps: float) -> None:
         """Set a robot's velocity target; it holds until the firmware watchdog expires."""
         r = self.robots[rid]
-        r.cmd = (float(v_mps), float(w_radps))
+        v, w = float(v_mps), float(w_radps)
+        if not (math.isfinite(v) and math.isfinite(w)):  # the firmware takes no NaN: a stop
+            v, w = 0.0, 0.0
+        r.cmd = (v, w)
         r.cmd_stamp_s = self.time_s
 
     def deactivate(self, rid: RobotId) -> None:

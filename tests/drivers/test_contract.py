@@ -19,9 +19,10 @@ world process and lock-step do. The rig's clock is simulated time (``SPEED`` x w
 ``T0_S``): the real drivers are given it, the simulated ones pass on the world's stamps, which
 are that clock's too. Loopback only; every wait is bounded.
 
-Where an implementation lacks a contract item the test says so; where an implementation breaks
-an item the interface (``agent.ports``) states, the test is a strict xfail for that
-implementation with the reason, so it turns into a failure once fixed (and is then un-marked).
+Where an implementation lacks a contract item the test says so. (The suite found four breaks of
+``agent.ports`` in the simulated drivers, since fixed: a NaN command drove at full speed, the
+base obeyed commands after close, the laser streamed after close, and the multi-process clock
+could go back.)
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ from sim_agent.emulators.sick_lms import SickLmsEmulator
 from sim_agent.world.port import WorldRobotPort
 from sim_agent.world.simulator import DT_S, World
 
-pytestmark = pytest.mark.timeout(30)
+pytestmark = [pytest.mark.timeout(30), pytest.mark.slow]  # real-time rigs: ~40 s in all
 
 T = TypeVar("T")
 
@@ -81,8 +82,9 @@ NO_RETURN_DEG = (17.0, 27.0)
 """Bearings (deg, robot frame) between the slab (< 14.0) and where the top wall comes within 8 m
 (> 29.6): their beams pass the slab and reach the far wall 17 m away, beyond the laser's range."""
 WALL_TOL_M = 0.03
-"""A few cm: 5 mm range noise, the world's ray cast (a quarter cell), the 1 mm wire resolution
-and MobileSim's laser mount (1.7 cm ahead of the centre the world casts from, see below)."""
+"""A few cm: 5 mm range noise, the world's ray cast (a quarter cell), the 1 mm wire resolution,
+and for MobileSimLaser its default mount (1.7 cm ahead, 0.8 cm left), which the P2OS emulator
+does not model: it serves the world's scan, cast from the robot's centre."""
 
 
 def room() -> OccupancyGrid:
@@ -279,12 +281,6 @@ def gather(poll: Callable[[], list[T]], n: int, timeout_s: float = 3.0) -> list[
     return out
 
 
-def xfail_for(request: pytest.FixtureRequest, kind: str, broken: str, reason: str) -> None:
-    """Mark this test a strict xfail when it runs on implementation ``broken``."""
-    if kind == broken:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
-
-
 BASES = ["real-on-emulator", "simulated"]
 LASERS = ["sick-on-emulator", "mobilesim-on-emulator", "simulated"]
 
@@ -445,12 +441,6 @@ def test_commands_after_close_do_not_move_the_robot(
 ) -> None:
     """agent.ports: close() stops and *disables the motors*. A velocity command (or stop())
     after close neither raises nor moves the robot."""
-    xfail_for(
-        request,
-        base_kind,
-        "simulated",
-        "SimBase.close() only sends zero velocity: later commands still reach the world",
-    )
     base.close()
     start = rig.truth()[0]
     rig.sim_wait(1.5, lambda: base.command_velocity(0.2, 0.3))
@@ -465,13 +455,6 @@ def test_non_finite_command_does_not_drive(
 ) -> None:
     """agent.ports: a driver fails safe. A non-finite speed (a NaN from a bad estimate) must not
     make the robot drive: the P2OS driver turns it into zero."""
-    xfail_for(
-        request,
-        base_kind,
-        "simulated",
-        "SimBase forwards the value; World.step clamps with min/max, which turns NaN into "
-        "+max_v and inf into +max_v: the robot drives off at full speed",
-    )
     drive(rig, base, bad, 0.0, 1.5)
     assert abs(rig.truth()[1]) < 1e-6
 
@@ -544,12 +527,6 @@ def test_laser_close_stops_the_stream_and_is_idempotent(
 ) -> None:
     """agent.ports: close() stops streaming. After close no new scan is delivered; a second
     close() is harmless."""
-    xfail_for(
-        request,
-        laser_kind,
-        "simulated",
-        "SimLaser.close() does nothing: poll() keeps returning the scans the world hands it",
-    )
     assert gather(laser.poll, 1)
     laser.close()
     laser.close()
@@ -581,3 +558,24 @@ def test_scan_stamp_is_when_its_ranges_were_measured(laser: LaserDriver, rig: Ri
         errors.append(measured - (SLAB_X0_M - float(np.interp(t, hist[:, 0], hist[:, 1]))))
     assert len(errors) >= 5
     assert max(abs(e) for e in errors) < 0.05, errors
+
+
+# --------------------------------------------------------------------------------------------
+# The clock the multi-process simulation injects into the real drivers
+# --------------------------------------------------------------------------------------------
+
+
+def test_multiprocess_sim_clock_never_goes_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    """agent.ports.Clock: never goes back. The rig above uses a clock that cannot; this is the one
+    the agent process of a multi-process simulation gives the P2OS and SICK drivers, with the
+    world's frames 100 ms apart in simulated time and the second one 50 ms late."""
+    from sim_agent.run import agent_process
+
+    wall = [100.0]
+    monkeypatch.setattr(time, "monotonic", lambda: wall[0])  # the module SimClock reads
+    clock = agent_process.SimClock(1.0)
+    clock.frame(1.0)
+    wall[0] += 0.15  # the frame of t = 1.1 s arrives 0.15 s of wall time later
+    before = clock.now()
+    clock.frame(1.1)
+    assert clock.now() >= before
