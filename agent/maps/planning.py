@@ -179,10 +179,14 @@ def build_planning_grid(
     trav = clear > (robot_radius_m + margin_m)
     # a robot already close to a wall must still be able to plan its way out
     soft = clear > robot_radius_m
-    reach = largest_interior_component(trav)
+    # on a map being built, the reachable region grows through every cell the robot fits in
+    # (clearance > radius, at the soft cost): a scanned door frame is a cell narrower on each
+    # side than the true one, and a 0.6-0.7 m passage would otherwise close
+    grow = soft if unknown_cost is not None else trav
+    reach = largest_interior_component(grow)
     if seeds:
         comps = [
-            component_at(trav, *_nearest_set(trav, int((y - grid.origin_y_m) / res),
+            component_at(grow, *_nearest_set(grow, int((y - grid.origin_y_m) / res),
                                              int((x - grid.origin_x_m) / res)))
             for x, y in seeds
         ]
