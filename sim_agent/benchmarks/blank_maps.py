@@ -28,6 +28,7 @@ Quick run: ``python -m sim_agent.benchmarks.blank_maps --seeds 2 --maps corridor
 from __future__ import annotations
 
 import argparse
+import csv
 import math
 import os
 import sys
@@ -134,6 +135,30 @@ def cells(
                 for p in policies
                 if p in EXPLORE_POLICIES
             ]
+    return out
+
+
+def load_rows(path: Path) -> list[Row]:
+    """Game rows written by an earlier run (``blank_maps_games.csv``), typed back."""
+    def num(v: str) -> float | None:
+        return float(v) if v not in ("", "None") else None
+
+    out: list[Row] = []
+    with path.open(newline="") as f:
+        for r in csv.DictReader(f):
+            row: Row = dict(r)
+            row["prior"] = r["prior"] == "True"
+            row["pursuers"] = int(r["pursuers"])
+            row["seed"] = int(r["seed"])
+            row["captured"] = r.get("captured") == "True"
+            for key in ("capture_time_s", "explore_time_s", "sim_time_s", "explored_fraction",
+                        "min_pursuer_separation_m", "wall_s"):
+                row[key] = num(r.get(key, ""))
+            for key in ("robot_robot_collisions", "robot_wall_collisions"):
+                row[key] = int(r[key]) if r.get(key) not in (None, "") else 0
+            for key in MARK_KEYS:
+                row[f"explored_{key}s"] = num(r.get(f"explored_{key}s", ""))
+            out.append(row)
     return out
 
 
@@ -259,9 +284,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="explored fraction that ends an exploration game (default 0.9)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 2,
                    help="parallel games (default: all cores)")
+    p.add_argument("--merge", nargs="+", type=Path, metavar="DIR",
+                   help="no games: re-make the tables and plot from earlier runs' blank_maps_games.csv")
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks"),
                    help="output folder (default docs/benchmarks/)")
     args = p.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.out, args.max_time)
     parts = set(args.only or PARTS)
     slam_seeds = args.slam_seeds if args.slam_seeds is not None else min(10, args.seeds)
     todo = cells(resolve_maps(args.maps), args.policies, parts)
@@ -290,6 +319,28 @@ def main(argv: list[str] | None = None) -> int:
                 print(line, file=sys.stderr, flush=True)
     if tty:
         print(file=sys.stderr)
+    _report(groups, args.out, args.max_time)
+    print(f"{len(jobs)} games in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def merge(folders: list[Path], out: Path, max_time_s: float) -> int:
+    """The tables and plots of several earlier runs' games (their ``blank_maps_games.csv``)."""
+    groups: dict[Cell, list[Row]] = {}
+    for folder in folders:
+        path = folder / "blank_maps_games.csv"
+        if not path.is_file():
+            print(f"blank_maps: {path} not found", file=sys.stderr)
+            return 2
+        for row in load_rows(path):
+            groups.setdefault(Cell(*(row[f.name] for f in fields(Cell))), []).append(row)
+    _report(groups, out, max_time_s)
+    return 0
+
+
+def _report(groups: dict[Cell, list[Row]], out: Path, max_time_s: float) -> None:
+    """Print the table, write the CSVs and the plot."""
+    args = argparse.Namespace(out=out, max_time=max_time_s)
     for rows in groups.values():
         rows.sort(key=lambda r: r["seed"])
     ordered = sorted(groups.items(), key=lambda kv: PARTS.index(kv[0].part))
@@ -312,9 +363,7 @@ def main(argv: list[str] | None = None) -> int:
         _write_csv(args.out / "blank_maps_explore.csv", explore)
         wrote.append("blank_maps_explore.csv")
     errors = sum(int(s["errors"]) for s in lines)
-    print(f"{len(jobs)} games ({errors} errors) in {time.perf_counter() - t0:.0f} s; wrote "
-          + ", ".join(f"{args.out}/{w}" for w in wrote))
-    return 0
+    print(f"{len(games)} games ({errors} errors); wrote " + ", ".join(f"{args.out}/{w}" for w in wrote))
 
 
 if __name__ == "__main__":
