@@ -1,6 +1,7 @@
 """Platform benchmark: ``python -m sim_agent.benchmarks.platform``.
 
-Prints, for the default game (2 pursuers, 1 evader, built-in corridor map):
+Prints, for the default game (2 pursuers, 1 evader, built-in corridor map, blank maps; the
+step time also with the map given in advance):
   * lock-step real-time factor (simulated s per wall s, one process, one core) and agent step
     time, median and p99 (the pure core only, over the last ``agent.runtime.STEP_WINDOW`` ticks
     of every agent: all of them in this game) and max (every tick), with ground-truth poses (the
@@ -8,7 +9,8 @@ Prints, for the default game (2 pursuers, 1 evader, built-in corridor map):
   * one-way message latency between two agent processes over Zenoh on loopback;
   * peak RSS of one agent process in a multi-process game, without Rerun;
   * capture rate and median capture time over N seeds (lock-step, on both cores).
-Targets of this stage: real-time factor >= 50, step p99 <= 10 ms, RSS <= 250 MB.
+Targets: real-time factor >= 50, step p99 <= 10 ms on a given map and <= 20 ms on a map being
+built (issue 12: the planning graph and belief cells are rebuilt as it grows), RSS <= 250 MB.
 """
 
 from __future__ import annotations
@@ -48,8 +50,10 @@ bus.close()
 """
 
 
-def _game(seed: int, max_time_s: float = 300.0, localization: str = "truth") -> dict[str, object]:
-    cfg = load_config(None, sim={"seed": seed}, game={"max_time_s": max_time_s})
+def _game(
+    seed: int, max_time_s: float = 300.0, localization: str = "truth", prior_map: str | None = None
+) -> dict[str, object]:
+    cfg = load_config(None, sim={"seed": seed}, game={"max_time_s": max_time_s, "prior_map": prior_map})
     game = LockstepGame(cfg, localization=localization)
     t0 = time.perf_counter()
     result = asdict(game.run())
@@ -61,19 +65,21 @@ def _game(seed: int, max_time_s: float = 300.0, localization: str = "truth") -> 
     return result
 
 
-def lockstep_speed(seed: int, localization: str) -> None:
-    r = _game(seed, localization=localization)
+def lockstep_speed(seed: int, localization: str, prior_map: str | None = None) -> None:
+    r = _game(seed, localization=localization, prior_map=prior_map)
     steps = np.asarray(r["steps_s"]) * 1e3
     max_ms = float(r["steps_max_s"]) * 1e3  # type: ignore[arg-type]
     rtf = float(r["sim_time_s"]) / float(r["wall_s"])  # type: ignore[arg-type]
     print(
-        f"lock-step default game (seed {seed}, localization {localization}): {r['sim_time_s']:.1f} sim s "
+        f"lock-step default game (seed {seed}, localization {localization}, "
+        f"{'prior map ' + prior_map if prior_map else 'blank maps'}): {r['sim_time_s']:.1f} sim s "
         f"in {r['wall_s']:.2f} wall s -> real-time factor {rtf:.1f}x"
         + (" (target >= 50x)" if localization == "truth" else "")
     )
     print(
         f"  agent step time over {r['steps_count']} ticks: median {np.median(steps):.3f} ms, "
-        f"p99 {np.percentile(steps, 99):.3f} ms, max {max_ms:.2f} ms (target p99 <= 10 ms)"
+        f"p99 {np.percentile(steps, 99):.3f} ms, max {max_ms:.2f} ms "
+        f"(target p99 <= {'10' if prior_map else '20'} ms)"
     )
 
 
@@ -212,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if "speed" not in args.skip:
         lockstep_speed(1, "truth")  # the platform's figure: coordination without estimation
+        lockstep_speed(1, "truth", "corridor")  # the same game on a map given in advance
         lockstep_speed(1, "slam")  # every robot running SLAM (the default pose source)
     if "latency" not in args.skip:
         message_latency(args.messages)
