@@ -77,6 +77,7 @@ class BeliefGrid:
     occlusion_pad: int
     diffusion_m2ps: float
     fingerprint: int
+    unknown: NDArray[np.bool_] | None = None  # per cell: never seen (all its planning cells unknown)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -165,7 +166,16 @@ def build_belief_grid(
         np.asarray(idx, dtype=np.int64), lap, graph, occ, occ_node, occ_res, pad,
         0.5 * evader_speed_mps**2 * PERSISTENCE_S,
         zlib.crc32(np.asarray([H, W, *cells], dtype="<u4").tobytes(), zlib.crc32(f"{res:.4f}".encode())) or 1,
+        _unknown_cells(planner, block_node, n),
     )
+
+
+def _unknown_cells(planner: PlanningGrid, block_node: NDArray[np.int64], n: int) -> NDArray[np.bool_] | None:
+    """Per belief cell: whether every planning cell in it is unknown (None on a known map)."""
+    if planner.unknown is None:
+        return None
+    known = ~planner.unknown.ravel()[planner.cell_of_node]
+    return np.bincount(block_node, weights=known.astype(np.float64), minlength=n) == 0.0
 
 
 def _occlusion_grid(
@@ -210,10 +220,11 @@ def transfer(old: BeliefGrid, new: BeliefGrid, p: NDArray[np.float64]) -> NDArra
 
     Both grids must lie on one lattice (origins on multiples of the cell size, as
     :mod:`agent.core.mapping` builds them). A cell in both keeps its mass; a cell that left
-    the belief (now a wall, or cut off from the team) hands its mass to the nearest cell kept:
-    the evader cannot be there, but it may be just behind (a door seen closed, or the evader
-    itself mapped in a doorway, seals a room: its mass waits at the door, and a pursuer that
-    goes to look re-opens it); a cell that joined (unexplored space the map now reaches) gets
+    the belief (now a wall, or cut off from the team) and had been seen hands its mass to the
+    nearest cell kept: the evader cannot be there, but it may be just behind (a door seen
+    closed, or the evader itself mapped in a doorway, seals a room: its mass waits at the door,
+    and a pursuer that goes to look re-opens it); a never-seen cell that left loses its mass
+    (unexplored space cut off as walls are seen is mostly the outside of the building); a cell that joined (unexplored space the map now reaches) gets
     the mean mass of the cells kept, as the uniform prior over unexplored space would; then
     it is renormalised."""
     res = old.resolution_m
@@ -232,8 +243,11 @@ def transfer(old: BeliefGrid, new: BeliefGrid, p: NDArray[np.float64]) -> NDArra
     joined[target[kept]] = False
     if joined.any():
         out[joined] = float(p[kept].mean()) if kept.any() else 1.0 / new.n_nodes
-    if (~kept).any():  # left cells: their mass to the nearest cell kept (the door that closed)
-        gone = np.flatnonzero(~kept)
+    # cells that left: a never-seen one (outside the building, sealed as its outline was seen)
+    # loses its mass; one the team had seen hands it to the nearest cell kept (the door that closed)
+    left = ~kept if old.unknown is None else ~kept & ~old.unknown
+    if left.any():
+        gone = np.flatnonzero(left)
         xs, ys = _block_centres(old, old.cell_of_node[gone])
         near = [new.node_at(x, y) for x, y in zip(xs.tolist(), ys.tolist(), strict=True)]
         np.add.at(out, np.asarray(near, dtype=np.int64), p[gone])
