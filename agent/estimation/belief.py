@@ -224,9 +224,9 @@ def transfer(old: BeliefGrid, new: BeliefGrid, p: NDArray[np.float64]) -> NDArra
     nearest cell kept: the evader cannot be there, but it may be just behind (a door seen
     closed, or the evader itself mapped in a doorway, seals a room: its mass waits at the door,
     and a pursuer that goes to look re-opens it); a never-seen cell that left loses its mass
-    (unexplored space cut off as walls are seen is mostly the outside of the building); a cell that joined (unexplored space the map now reaches) gets
-    the mean mass of the cells kept, as the uniform prior over unexplored space would; then
-    it is renormalised."""
+    (unexplored space cut off as walls are seen is mostly the outside of the building); a
+    cell that joined (unexplored space the map now reaches) gets the mean mass of the cells
+    kept, as the uniform prior over unexplored space would; then it is renormalised."""
     res = old.resolution_m
     dc = round((old.origin_x_m - new.origin_x_m) / res)
     dr = round((old.origin_y_m - new.origin_y_m) / res)
