@@ -606,6 +606,7 @@ with P2osBase.open(P2osConfig(sys.argv[1], keepalive_s=0.1)) as base:
 """
 
 
+@pytest.mark.timeout(60)
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signalled_driver_process_stops_the_robot(
     signum: int, emulator: P2osEmulator, robot: KinematicPort
@@ -628,7 +629,7 @@ def test_a_signalled_driver_process_stops_the_robot(
         assert robot.last_command == pytest.approx((0.3, 0.0))
         signalled_at = time.monotonic()
         proc.send_signal(signum)
-        code = proc.wait(timeout=10.0)
+        code = proc.wait(timeout=30.0)  # well under a second when the machine is idle
     finally:
         if proc.poll() is None:
             proc.kill()

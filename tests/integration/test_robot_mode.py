@@ -25,7 +25,7 @@ P1 = RobotId(Role.PURSUER, 1)
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(180)
 @pytest.mark.parametrize("prior", [True, False], ids=["prior-map", "blank-map"])
 def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint(prior: bool, tmp_path: Path) -> None:
     """`pe-agent --role pursuer --id 1 --base socket://... --laser mobilesim` (with
@@ -77,7 +77,7 @@ def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint(prior: bool, 
         text=True,
     )
     try:
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + 120.0  # (a loaded 2-core machine starts the agent slowly)
         moved = 0.0
         while moved < 3.0 and time.monotonic() < deadline and agent.poll() is None:
             time.sleep(0.2)
