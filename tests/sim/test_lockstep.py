@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from dataclasses import asdict
 
+import pytest
+
 from agent.config import load_config
 from sim_agent.run.lockstep import LockstepGame
 
@@ -14,6 +16,7 @@ def play(seed: int, max_time: float = 300.0) -> dict[str, object]:
     return asdict(LockstepGame(cfg).run())
 
 
+@pytest.mark.slow  # a whole game: over 5 s
 def test_same_seed_same_game_bit_for_bit() -> None:
     """Two runs with one seed give identical result JSON; another seed gives another game."""
     a, b = play(7, 60.0), play(7, 60.0)

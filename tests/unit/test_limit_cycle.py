@@ -200,6 +200,7 @@ def test_two_pursuers_head_on_in_a_corridor_give_way(tmp_path: Path) -> None:
     assert sum(r.wall_collisions for r in game.world.robots.values()) == 0
 
 
+@pytest.mark.slow  # a whole game: over 5 s
 def test_three_pursuers_meeting_in_the_middle_pass_without_contact(tmp_path: Path) -> None:
     """Any number of pursuers: three converge on one point from three sides and cross it."""
     homes = {P1: (2.0, 6.0, 0.0), P2: (14.0, 6.0, 180.0), P3: (8.0, 0.8, 90.0)}

@@ -81,6 +81,7 @@ def test_merge_refuses_different_resolutions() -> None:
         map_merge.merge([grid([[0.0]], 0.0, 0.0), grid([[0.0]], 0.0, 0.0, res=0.1)])
 
 
+@pytest.mark.slow  # a whole game: over 5 s
 def test_slam_game_captures_and_the_team_map_covers_both_pursuers() -> None:
     """Every robot localises by SLAM (no ground truth): the game still ends in capture with
     no collision, poses stay within 0.25 m of the truth, and each pursuer's team map holds

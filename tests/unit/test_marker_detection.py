@@ -583,6 +583,7 @@ def test_sim_camera_with_zoom_and_tilt(tilt: float, zoom: float) -> None:
 # --- camera detection in whole lock-step games and the benchmark's scoring ------------------------
 
 
+@pytest.mark.slow  # a whole game: over 5 s
 def test_lockstep_game_with_camera_detection_ends_in_capture() -> None:
     """``--detector camera``: the world hands the pursuers rendered frames, each pursuer's
     perception stage detects the marker (the camera's 48.8 deg view, not the oracle's 60 deg)
