@@ -589,7 +589,9 @@ def test_close_on_signals_stops_the_robot(base: P2osBase, robot: KinematicPort) 
 REPO = Path(__file__).resolve().parents[2]
 
 _DRIVE_UNTIL_SIGNALLED = """
-import sys, time
+import signal, sys, time
+# a child of a background job starts with SIGINT ignored (inherited): take Python's default back
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from agent.drivers.p2os import P2osBase, close_on_signals
 from agent.drivers.p2os_link import P2osConfig
 
