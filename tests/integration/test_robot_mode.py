@@ -81,8 +81,9 @@ def test_pursuer_drives_a_mobilesim_like_robot_and_stops_on_sigint(prior: bool, 
     try:
         deadline = time.monotonic() + 120.0  # (a loaded 2-core machine starts the agent slowly)
         moved = 0.0
-        # on a blank map the first targets can be near (2.2 m in 120 s seen on a loaded machine)
-        enough_m = 3.0 if prior else 1.5
+        # 2 m of searching without a wall contact is the point (a loaded 2-core machine, with the
+        # suite's real-time games beside it, gave 2.8 m in 120 s; an idle one 3 m in < 30 s)
+        enough_m = 2.0 if prior else 1.5
         while moved < enough_m and time.monotonic() < deadline and agent.poll() is None:
             time.sleep(0.2)
             moved = world.robots[P1].path_length_m
