@@ -31,12 +31,12 @@ def frontier_targets(
     targets: dict[RobotId, Point] = {}
     xs, ys = planner.node_xy(found.nodes)
     for rid in sorted(team):
-        d = planner.distances_from([team[rid]])[found.nodes]
-        d = np.where(d < MIN_GOAL_M, np.inf, d)
+        raw = planner.distances_from([team[rid]])[found.nodes]  # one Dijkstra per pursuer
+        d = np.where(raw < MIN_GOAL_M, np.inf, raw)
         free = np.where(np.isin(found.label, list(claimed)), np.inf, d)
         pick = free if np.isfinite(free).any() else d
         if not np.isfinite(pick).any():
-            pick = np.asarray(planner.distances_from([team[rid]])[found.nodes])
+            pick = raw
             if not np.isfinite(pick).any():
                 continue
         k = int(np.argmin(pick))

@@ -106,9 +106,9 @@ def integrate_scan(grid: LogOddsGrid, scan: LaserScan, pose: Pose2, config: Grid
     unit = d / n[:, None]
     depth = np.minimum(reach[:-1], reach[1:])
     wedge = np.stack((unit[:-1] * depth[:, None], unit[1:] * depth[:, None]), axis=1)
-    chain = np.concatenate((unit * reach[:, None], np.zeros((1, 2))))[:, None, :]
-    body = np.concatenate((chain[:-2], wedge), axis=1).reshape(-1, 2)
-    free_poly = origin + np.vstack((body, chain[-2]))
+    chain = (unit * reach[:, None])[:, None, :]
+    body = np.concatenate((chain[:-1], wedge), axis=1).reshape(-1, 2)
+    free_poly = origin + np.vstack((body, chain[-1]))
     pts = np.vstack((origin[None, :], free_poly, ends[hit]))
     grid = _grow(grid, pts.min(axis=0), pts.max(axis=0), config)
     res = grid.resolution_m
