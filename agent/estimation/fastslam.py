@@ -41,14 +41,8 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.estimation.scan_lines import (
-    LineSet,
-    extend_reference,
-    extract_lines,
-    register_scans,
-    scan_points,
-    scan_reference,
-)
+from agent.estimation.scan_lines import LineSet, extract_lines, scan_points
+from agent.estimation.scan_match import extend_reference, register_scans, scan_reference
 from agent.estimation.slam_association import associate
 from agent.estimation.slam_geometry import LOG_2PI, compose, inv2, wrap
 from agent.estimation.slam_landmarks import add_landmarks, merge_landmarks, update_landmarks

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.estimation.scan_lines import LineConfig, MatchConfig, ScanRef
+from agent.estimation.scan_lines import LineConfig
+from agent.estimation.scan_match import MatchConfig, ScanRef
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,15 +8,8 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from agent.estimation.scan_lines import (
-    LineConfig,
-    MatchConfig,
-    extract_lines,
-    fit_line_tls,
-    register_scans,
-    scan_points,
-    scan_reference,
-)
+from agent.estimation.scan_lines import LineConfig, extract_lines, fit_line_tls, scan_points
+from agent.estimation.scan_match import MatchConfig, register_scans, scan_reference
 from agent.types import BeamFlag, LaserScan, Pose2
 
 ROOM = np.array([  # x1 y1 x2 y2, metres: an 8 x 6 m room and a slanted board
