@@ -8,47 +8,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from agent.estimation.scan_lines import LineConfig, extract_lines, fit_line_tls, scan_points
-from agent.estimation.scan_match import MatchConfig, register_scans, scan_reference
-from agent.types import BeamFlag, LaserScan, Pose2
-
-ROOM = np.array([  # x1 y1 x2 y2, metres: an 8 x 6 m room and a slanted board
-    [-3, -2, 5, -2], [5, -2, 5, 4], [5, 4, -3, 4], [-3, 4, -3, -2], [1.0, 1.0, 2.0, 1.5],
-], dtype=float)
-
-
-def raycast(walls: NDArray[np.float64], pose: tuple[float, float, float], *, beams: int = 361,
-            fov: float = math.pi, max_range: float = 30.0, sigma: float = 0.0,
-            rng: np.random.Generator | None = None) -> LaserScan:
-    """A SICK-like scan of wall segments from ``pose``: first hit of every beam, plus
-    Gaussian range noise; beams that hit nothing are NO_RETURN at ``max_range``."""
-    return raycast_walls(walls, pose, beams=beams, fov=fov, max_range=max_range, sigma=sigma,
-                         rng=rng)[0]
-
-
-def raycast_walls(walls: NDArray[np.float64], pose: tuple[float, float, float], *,
-                  beams: int = 361, fov: float = math.pi, max_range: float = 30.0,
-                  sigma: float = 0.0, rng: np.random.Generator | None = None
-                  ) -> tuple[LaserScan, NDArray[np.intp]]:
-    """:func:`raycast`, and the index of the wall each beam hit (-1 for none)."""
-    step = fov / (beams - 1)
-    ang = pose[2] - fov / 2 + step * np.arange(beams)
-    d = np.column_stack((np.cos(ang), np.sin(ang)))
-    w0, e = walls[:, :2], walls[:, 2:] - walls[:, :2]
-    q = w0[None] - np.array(pose[:2])[None, None]
-    den = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (q[..., 0] * e[None, :, 1] - q[..., 1] * e[None, :, 0]) / den
-        u = (q[..., 0] * d[:, None, 1] - q[..., 1] * d[:, None, 0]) / den
-    t = np.where((den != 0) & (t > 0) & (u >= 0) & (u <= 1), t, np.inf)
-    which = t.argmin(axis=1) if len(walls) else np.zeros(beams, np.intp)
-    t = t.min(axis=1) if len(walls) else np.full(beams, np.inf)
-    hit = np.isfinite(t) & (t < max_range)
-    r = np.where(hit, t, max_range)
-    if rng is not None and sigma > 0:
-        r = np.where(hit, r + sigma * rng.standard_normal(beams), r)
-    flags = np.where(hit, BeamFlag.OK, BeamFlag.NO_RETURN).astype(np.uint8)
-    return LaserScan(0.0, -fov / 2, step, r, max_range, flags), np.where(hit, which, -1)
+from agent.estimation.scan_lines import extract_lines, fit_line_tls
+from agent.types import LaserScan, Pose2
+from tests.worlds import ROOM, raycast, raycast_walls
 
 
 def true_line(wall: NDArray[np.float64], pose: tuple[float, float, float]) -> tuple[float, float]:
@@ -136,34 +98,3 @@ def test_no_returns_and_clutter_give_no_lines() -> None:
     rng = np.random.default_rng(4)
     noise = LaserScan(0.0, -math.pi / 2, math.pi / 180, rng.uniform(0.5, 6.0, 181), 30.0)
     assert len(extract_lines(noise)) <= 1
-
-
-def test_registration_recovers_motion_from_a_poor_odometry_guess() -> None:
-    cfg = MatchConfig()
-    rng = np.random.default_rng(5)
-    a, motion = (0.0, 0.0, 0.3), np.array([0.6, 0.1, math.radians(20.0)])
-    c, s = math.cos(a[2]), math.sin(a[2])
-    b = (a[0] + c * motion[0] - s * motion[1], a[1] + s * motion[0] + c * motion[1],
-         a[2] + motion[2])
-    lc = LineConfig()
-    ref = scan_reference(scan_points(raycast(ROOM, a, sigma=0.005, rng=rng), lc), cfg)
-    pts = scan_points(raycast(ROOM, b, sigma=0.005, rng=rng), lc)
-    guess = motion + np.array([0.08, -0.05, math.radians(4.0)])
-    prior = np.diag([0.1**2, 0.1**2, math.radians(5.0) ** 2])
-    est, info = register_scans(ref, pts, guess, prior, cfg)
-    assert info is not None and np.all(np.linalg.eigvalsh(info) > 0)
-    assert est[:2] == pytest.approx(motion[:2], abs=0.01)
-    assert est[2] == pytest.approx(motion[2], abs=math.radians(0.2))
-
-
-def test_registration_information_is_small_along_a_corridor() -> None:
-    corridor = np.array([[-20, 1, 20, 1], [-20, -1, 20, -1]], dtype=float)
-    cfg, lc = MatchConfig(), LineConfig()
-    ref = scan_reference(scan_points(raycast(corridor, (0.0, 0.0, 0.0)), lc), cfg)
-    pts = scan_points(raycast(corridor, (0.5, 0.0, 0.0)), lc)
-    prior = np.diag([0.05**2, 0.05**2, math.radians(2.0) ** 2])
-    est, info = register_scans(ref, pts, np.array([0.45, 0.02, 0.01]), prior, cfg)
-    assert info is not None
-    assert est[1] == pytest.approx(0.0, abs=0.003) and est[2] == pytest.approx(0.0, abs=1e-3)
-    assert info[0, 0] < 1e-3 * info[1, 1]  # x (along the corridor) is not observed
-    assert est[0] == pytest.approx(0.45, abs=0.01)  # so the odometry prior keeps it
