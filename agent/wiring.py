@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 from agent.clock import MonotonicClock
@@ -112,6 +112,8 @@ def build_runner(
     """
     clock = clock if clock is not None else default_clock(mode)
     ctx = build_context(me, config, grid, start, localization, config.sim.seed, seeds=seeds)
+    if viz is None:  # no one watches: draw nothing (the team map's merge alone is ~10 % of a step)
+        ctx = replace(ctx, viz=replace(ctx.viz, drawn=False))
     state = initial_state(ctx)
     drivers = open_drivers(clock)
     try:

@@ -53,8 +53,11 @@ class TeamTiming:
 
 @dataclass(frozen=True, slots=True)
 class VizTiming:
-    """How often the heavier viz items are drawn (ticks): they are for people, not the loop."""
+    """How often the heavier viz items are drawn (ticks): they are for people, not the loop.
+    With ``drawn`` False (no visualizer attached) nothing is drawn: the team map's merge and
+    the belief image cost the loop time for no one."""
 
+    drawn: bool = True
     belief_ticks: int = 10  # the belief image (a few thousand cells)
     role_ticks: int = 5  # role labels and the team's targets
     map_ticks: int = 20  # the SLAM team map (a merge of every teammate's map)

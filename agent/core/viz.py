@@ -34,6 +34,8 @@ def items(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
     the role label every ``role_ticks`` ticks and (pursuers) the belief map every
     ``belief_ticks`` ticks."""
     me, every = state.ctx.me, state.ctx.viz
+    if not every.drawn:
+        return ()
     base = f"world/agents/{me.role.value}{me.number}"
     out: list[VizItem] = []
     pose = state.pose

@@ -14,7 +14,7 @@ from agent.ports import Clock, Inbox
 from agent.protocol.messages import Message
 from agent.runtime import StepTimes
 from agent.transport.session import ZenohFlags
-from agent.types import Pose2, RobotId, Role
+from agent.types import Odometry, Pose2, RobotId, Role
 from agent.wiring import Drivers, RunMode, build_runner, default_clock
 from sim_agent.drivers.simulated import RobotIO, SimBase, SimLaser
 
@@ -140,3 +140,39 @@ def test_zenoh_flags_from_the_command_line_over_the_config_table() -> None:
     assert conf.get_json("transport/link/tx/lease") == "3000"  # --cfg last
     with pytest.raises(ValueError, match="KEY:VALUE"):
         ZenohFlags(cfg=("no-colon",)).config()
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.items: list[object] = []
+
+    def log(self, tick: int, now: float, items: tuple[object, ...]) -> None:
+        self.items.extend(items)
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("watched", [False, True])
+def test_nothing_is_drawn_unless_a_visualizer_is_attached(watched: bool) -> None:
+    """Without a viewer the core makes no viz items (the team-map merge is not paid for)."""
+    io = _io()
+    rec = Recorder()
+    runner = build_runner(
+        RunMode.LOCKSTEP,
+        load_config(None),
+        P1,
+        load_map("corridor"),
+        Pose2(1.0, 1.0, 0.0),
+        localization="truth",
+        open_drivers=lambda clock: Drivers(SimBase(io), SimLaser(io)),
+        open_bus=NoBus,
+        clock=FixedClock(0.0),
+        viz=rec if watched else None,
+    )
+    io.odometry.append(Odometry(0.0, Pose2(0.0, 0.0, 0.0), 0.0, 0.0, Pose2(1.0, 1.0, 0.0)))
+    out = runner.tick(0.0)
+    assert runner.state.pose is not None
+    assert runner.state.ctx.viz.drawn is watched
+    assert bool(out.viz) is watched
+    assert bool(rec.items) is watched
