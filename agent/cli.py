@@ -29,8 +29,7 @@ from agent.config import (
     ConfigError,
     load_config,
 )
-from agent.maps.aria import MapFormatError
-from agent.ports import DriverError
+from agent.errors import DriverError, MapFormatError
 from agent.types import RobotId, Role
 
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2

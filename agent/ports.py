@@ -19,25 +19,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+from agent.errors import DeviceNotFound, DriverError, PermissionDeniedOnPort, ProtocolError
 from agent.protocol.messages import Message
 from agent.types import CameraFrame, DetectionSet, LaserScan, Odometry, RobotId
 from agent.viz.events import VizItem
 
-
-class DriverError(RuntimeError):
-    """A driver could not do what was asked; the message says what and how to fix it."""
-
-
-class DeviceNotFound(DriverError):
-    """The configured port or device does not exist."""
-
-
-class PermissionDeniedOnPort(DriverError):
-    """The port exists but this user may not open it (usually: not in the dialout group)."""
-
-
-class ProtocolError(DriverError):
-    """The device answered with something the protocol does not allow."""
+__all__ = [
+    "BaseDriver", "Bus", "CameraDriver", "Clock", "DeviceNotFound", "DriverError", "Inbox", "LaserDriver",
+    "PermissionDeniedOnPort", "ProtocolError", "Visualizer",
+]
 
 
 @runtime_checkable

@@ -45,12 +45,12 @@ from agent.drivers.p2os_link import P2osConnection
 from agent.drivers.ptz_camera import PtzCameraConfig, PtzCameraDriver, PtzModelName
 from agent.drivers.ptz_lines import AuxControlLine
 from agent.drivers.sick_lms import SickLmsConfig, SickLmsDriver
-from agent.ports import CameraDriver, Clock, LaserDriver
+from agent.ports import CameraDriver, Clock, LaserDriver, Visualizer
 from agent.runtime import AgentRunner, map_path_for, run_realtime, save_team_map
 from agent.transport.session import open_session
 from agent.transport.zenoh_bus import ZenohBus
 from agent.types import Pose2, RobotId, Role
-from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
+from agent.viz.sink import RerunSink, open_recording
 from agent.wire.sick_lms import Units
 from agent.wiring import Drivers, RunMode, agent_map, build_runner
 
@@ -200,13 +200,15 @@ def run_robot(config: Config, args: argparse.Namespace, me: RobotId, stop: threa
         f"the prior map {config.game.prior_map}" if grid is not None else "a blank map",
     )
     truth = args.localization == "truth"  # only MobileSim reports its true pose
-    viz: RerunViz | None = None
+    viz: Visualizer | None = None
     runner: AgentRunner | None = None
     try:
         opened = open_recording(
             config.game.game_id, RerunSink(args.spawn, args.connect_viewer, args.save, args.serve)
         )
         if opened is not None:
+            from agent.viz.rerun_viz import RerunViz, log_map
+
             if grid is not None:
                 log_map(opened[0], grid)
             viz = RerunViz(opened[0], time_name="robot_time")

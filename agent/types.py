@@ -11,9 +11,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import Enum, StrEnum
+from typing import TYPE_CHECKING
 
-import numpy as np
-from numpy.typing import NDArray
+if TYPE_CHECKING:  # numpy is imported where arrays are made: the CLI starts without it
+    import numpy as np
+    from numpy.typing import NDArray
 
 Point = tuple[float, float]  # a position in metres (x, y), in the frame of its context
 
@@ -142,6 +144,8 @@ class LaserScan:
 
     @property
     def bearings_rad(self) -> NDArray[np.float64]:
+        import numpy as np
+
         n = len(self.ranges_m)
         return self.angle_min_rad + self.angle_increment_rad * np.arange(n, dtype=np.float64)
 

@@ -16,12 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.errors import MapFormatError as MapFormatError  # re-exported: readers catch it here
 from agent.maps.grid import FREE, OCCUPIED, NamedPose, OccupancyGrid, rasterize_segments
 from agent.types import Pose2
-
-
-class MapFormatError(ValueError):
-    """The file is not a map we can read; the message names the file and line."""
 
 
 def load_aria_map(path: str | Path, resolution_m: float = 0.05, margin_m: float = 0.5) -> OccupancyGrid:

@@ -10,36 +10,22 @@ is caught by the runner so visualization never breaks the loop.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
 from agent.maps.grid import OccupancyGrid
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizScalar, VizText
+from agent.viz.sink import RerunSink
 
 log = logging.getLogger(__name__)
 
 APP_ID = "pe-agent"
 
 
-@dataclass(frozen=True, slots=True)
-class RerunSink:
-    """Where a recording goes (one of them; None everywhere = no recording)."""
-
-    spawn: bool = False
-    connect_url: str | None = None
-    save_path: Path | None = None
-    serve: bool = False
-
-    @property
-    def enabled(self) -> bool:
-        return self.spawn or self.connect_url is not None or self.save_path is not None or self.serve
-
-
-def open_recording(recording_id: str, sink: RerunSink) -> tuple[rr.RecordingStream, str | None] | None:
-    """A recording stream attached to ``sink``; returns it and the URL when serving."""
+def open_stream(recording_id: str, sink: RerunSink) -> tuple[rr.RecordingStream, str | None] | None:
+    """A recording stream attached to ``sink``; returns it and the URL when serving (callers
+    go through :func:`agent.viz.sink.open_recording`, which avoids importing Rerun)."""
     if not sink.enabled:
         return None
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)

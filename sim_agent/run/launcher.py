@@ -35,7 +35,7 @@ from agent.protocol import keys
 from agent.runtime import map_path_for, save_team_map
 from agent.transport.session import ZenohFlags, open_session
 from agent.types import RobotId, Role
-from agent.viz.rerun_viz import RerunSink, RerunViz, log_map, open_recording
+from agent.viz.sink import RerunSink, open_recording
 from sim_agent.run.lockstep import LockstepGame, Progress
 from sim_agent.world import scenario
 from sim_agent.world.referee import EXPLORED, GameResult
@@ -140,6 +140,7 @@ def run_lockstep(config: Config, args: argparse.Namespace) -> int:
     world_viz = None
     opened = open_recording(f"{config.game.game_id}-{config.sim.seed}", _sink(args))
     if opened is not None:
+        from agent.viz.rerun_viz import RerunViz, log_map
         from sim_agent.world.viz import WorldViz
 
         rec, url = opened
@@ -200,6 +201,7 @@ def run_world(config: Config, args: argparse.Namespace) -> int:
     world_viz = None
     opened = open_recording(config.game.game_id, _sink(args, "world"))
     if opened is not None:
+        from agent.viz.rerun_viz import log_map
         from sim_agent.world.viz import WorldViz
 
         log_map(opened[0], load_map(config.game.map, config.sim.map_resolution_m))
@@ -232,6 +234,8 @@ def run_agent(config: Config, args: argparse.Namespace, me: RobotId) -> int:
     viz = None
     opened = open_recording(config.game.game_id, _sink(args, f"{me.role.value}{me.number}"))
     if opened is not None:
+        from agent.viz.rerun_viz import RerunViz
+
         viz = RerunViz(opened[0])
     session = open_session(config.zenoh, args)
     save = map_path_for(args.save_map, me, several=False) if args.save_map is not None else None

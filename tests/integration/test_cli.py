@@ -115,3 +115,21 @@ def test_save_map_writes_each_pursuers_slam_team_map_as_a_ros_map(tmp_path: Path
     row = int((home.y_m - grid.origin_y_m) / grid.resolution_m)
     assert grid.data[row, col] == FREE
     assert (grid.data == OCCUPIED).sum() > 200 and (grid.data == FREE).sum() > 2000
+
+
+@pytest.mark.parametrize(
+    ("module", "absent"),
+    [
+        ("agent.cli", ("numpy", "scipy", "cv2", "zenoh", "rerun")),  # --help needs none of them
+        ("agent.robot", ("rerun", "matplotlib")),  # a robot without a viewer never loads Rerun
+        ("sim_agent.run.launcher", ("rerun", "matplotlib")),
+    ],
+)
+def test_imports_stay_lazy(module: str, absent: tuple[str, ...]) -> None:
+    """What a module loads at import (a fresh interpreter): the heavy libraries it must not."""
+    import subprocess
+    import sys
+
+    code = f"import sys, {module}; print(' '.join(m for m in {absent!r} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == ""
