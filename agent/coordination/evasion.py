@@ -36,10 +36,9 @@ FLEE_MARGIN_M = 1.0
 def _distances(
     cells: BeliefGrid, me: Point, pursuers: list[Point]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Path length (m) from me, and from the nearest pursuer, to every cell."""
-    d = cells.distances_from([me, *pursuers])
-    d_p = d[1:].min(axis=0) if pursuers else np.full(cells.n_nodes, np.inf)
-    return d[0], d_p
+    """Path length (m) from me, and from the nearest pursuer, to every cell (two searches,
+    however many pursuers: the pursuers' is one multi-source search)."""
+    return cells.distances_from([me])[0], cells.nearest_from(pursuers)[0]
 
 
 def flee_target(

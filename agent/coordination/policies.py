@@ -104,6 +104,10 @@ class Decision:
     phi_rad: float = 0.0
     origin: dict[RobotId, Point] = field(default_factory=dict)
     hunted: bool = False
+    # the hiding prior's path lengths from ``origin`` on ``hiding_cells``: computed once per
+    # belief grid (one multi-source search), not per decision and pursuer
+    hiding: NDArray[np.float64] | None = field(default=None, compare=False, repr=False)
+    hiding_cells: BeliefGrid | None = field(default=None, compare=False, repr=False)
 
 
 def decide(
@@ -133,7 +137,11 @@ def decide(
     hunted = tracking or (previous is not None and previous.hunted)
     hiding = None
     if policy in ("improved-global-max", "assigned-global-max") and not hunted:
-        hiding = bg.distances_from([origin[rid] for rid in sorted(origin)])
+        cached = previous is not None and previous.hiding_cells is bg and previous.origin == origin
+        if cached and previous is not None and previous.hiding is not None:
+            hiding = previous.hiding
+        else:
+            hiding = bg.nearest_from([origin[rid] for rid in sorted(origin)])[0]
     if policy == "global-max":
         d = _global_max(bg, predicted, team, tracking)
     elif policy == "frontier":
@@ -146,7 +154,8 @@ def decide(
         d = _assigned(bg, predicted, team, tracking, velocity, game, previous, hiding)
     else:
         raise ValueError(f"unknown pursuit policy {policy!r}")
-    d = replace(d, origin=origin, hunted=hunted)
+    cells = bg if hiding is not None else None
+    d = replace(d, origin=origin, hunted=hunted, hiding=hiding, hiding_cells=cells)
     if tracking or previous is None or previous.tracking or policy == "frontier":
         return d  # (a frontier next to a reached one is a new target, not dithering)
     # search targets that moved less than SNAP_M stay put (ours: no dithering, fewer re-plans)
@@ -225,21 +234,37 @@ def _improved(
     hiding: NDArray[np.float64] | None,
 ) -> Decision:
     ids = sorted(team)
-    dist = bg.distances_from([team[rid] for rid in ids])
     if tracking:
+        dist = bg.distances_from([team[rid] for rid in ids])
         return _improved_tracking(bg, bel.most_likely(bg, predicted), ids, team, dist, velocity, game)
     found, _ = search_modes(bg, predicted, len(ids), hiding)
     free = list(range(len(ids)))
     chosen: dict[RobotId, Point] = {}
     keys: dict[RobotId, int] = {}
-    for m in found:
-        k = min(free, key=lambda i: (dist[i, m], i))
+    for m, k in zip(found, _nearest_free(bg, [team[rid] for rid in ids], found), strict=False):
         free.remove(k)
         chosen[ids[k]], keys[ids[k]] = bg.xy(m), m
     for k in free:  # fewer modes than pursuers: the rest share the best one
         m = found[0] if found else bg.node_at(*team[ids[k]])
         chosen[ids[k]], keys[ids[k]] = bg.xy(m), m
     return Decision("improved-global-max", False, chosen, dict.fromkeys(ids, "searcher"), keys=keys)
+
+
+def _nearest_free(bg: BeliefGrid, points: list[Point], modes: list[int]) -> list[int]:
+    """Greedy assignment in mode order: each mode takes the nearest pursuer (path length) not
+    taken yet, one per mode while pursuers last; a mode no free pursuer reaches takes the
+    lowest free index. One multi-source search from the free pursuers, repeated only when a
+    mode's nearest pursuer was taken by an earlier mode (rare: the team is spread out), where
+    per-pursuer rows cost a search per pursuer on every decision of every pursuer."""
+    taken: list[int] = []
+    pool: list[int] = []  # the pursuers ``near`` refers to (a superset of the free ones)
+    near: NDArray[np.intp] | None = None
+    for m in modes[: len(points)]:
+        if near is None or near[m] < 0 or pool[int(near[m])] in taken:
+            pool = [i for i in range(len(points)) if i not in taken]
+            near = bg.nearest_from([points[i] for i in pool])[1]
+        taken.append(pool[int(near[m])] if near[m] >= 0 else pool[0])
+    return taken
 
 
 def _improved_tracking(

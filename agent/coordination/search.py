@@ -29,13 +29,14 @@ HIDE_SCALE_M = 6.0
 def score(
     bg: BeliefGrid, predicted: NDArray[np.float64], d_start: NDArray[np.float64] | None = None
 ) -> NDArray[np.float64]:
-    """Belief mass around each cell (see the module docstring); given the path lengths (m,
-    one row per start position) ``d_start``, times the hiding prior exp(d / HIDE_SCALE_M) of
-    the distance d to the nearest start, scaled to 1 at the farthest cell."""
+    """Belief mass around each cell (see the module docstring); given the path lengths (m)
+    ``d_start`` from the start positions (one row per start, or one row of the nearest start's,
+    :meth:`BeliefGrid.nearest_from`), times the hiding prior exp(d / HIDE_SCALE_M) of the
+    distance d to the nearest start, scaled to 1 at the farthest cell."""
     s = bel.smoothed(bg, predicted, SCORE_RADIUS_M)
     if d_start is None or not len(d_start):
         return s
-    d = d_start.min(axis=0)
+    d = d_start.min(axis=0) if d_start.ndim == 2 else d_start
     d = np.where(np.isfinite(d), d, 0.0)
     return s * np.exp((d - d.max()) / HIDE_SCALE_M)
 

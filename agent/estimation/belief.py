@@ -102,6 +102,21 @@ class BeliefGrid:
         nodes = [self.node_at(x, y) for x, y in points]
         return np.atleast_2d(np.asarray(dijkstra(self.graph, directed=True, indices=nodes)))
 
+    def nearest_from(self, points: list[Point]) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+        """Path length (m) from the nearest of ``points`` to every cell and which point that is
+        (index into ``points``, the lowest of points sharing a cell; -1 where none reaches):
+        one multi-source search, where :meth:`distances_from` runs one per point."""
+        nodes = [self.node_at(x, y) for x, y in points]
+        if not nodes:
+            return np.full(self.n_nodes, np.inf), np.full(self.n_nodes, -1, np.intp)
+        d, _, src = dijkstra(
+            self.graph, directed=True, indices=nodes, min_only=True, return_predecessors=True
+        )
+        first = np.full(self.n_nodes, -1, np.intp)
+        first[np.asarray(nodes[::-1])] = np.arange(len(nodes) - 1, -1, -1)  # lowest index wins
+        which = np.where(src >= 0, first[np.maximum(src, 0)], -1)
+        return np.asarray(d, dtype=np.float64), which.astype(np.intp)
+
     def neighbours(self, node: int) -> NDArray[np.int32]:
         """The cells linked to ``node``."""
         lap = self.laplacian

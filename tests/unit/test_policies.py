@@ -307,3 +307,53 @@ def test_limit_cycle_evader_hides_then_flees_in_danger() -> None:
     near_ = RobotState(P1, 0.2, Pose2(18.0, 11.0, 0.0), 0.5, 0.0, "pursue")
     s, _ = step(s, Inputs(odometry=(odo(0.2, 20.0, 11.0),), messages=(near_,)), 0.2)
     assert s.phase == "flee" and s.nav.goal is not None and s.nav.goal[0] > 20.0
+
+
+SPLIT = room(wall_x_m=6.0)
+SPLIT_PLANNER = build_planning_grid(SPLIT, 0.26, 0.12, 0.2, seeds=[(3.0, 3.0)])
+SPLIT_BG = bel.build_belief_grid(SPLIT, SPLIT_PLANNER, 0.4)
+
+
+def test_one_multi_source_search_gives_the_nearest_pursuer_everywhere() -> None:
+    """nearest_from is the row-wise minimum of distances_from, and says whose it is."""
+    pts = [(1.0, 1.0), (5.0, 4.5), (9.0, 2.0), (11.0, 5.0)]
+    rows = SPLIT_BG.distances_from(pts)
+    d, which = SPLIT_BG.nearest_from(pts)
+    assert d == pytest.approx(rows.min(axis=0))
+    unique = np.sort(rows, axis=0)[1] - rows.min(axis=0) > 1e-9  # no tie for the nearest
+    assert unique.sum() > 0.9 * SPLIT_BG.n_nodes
+    assert np.array_equal(which[unique], rows.argmin(axis=0)[unique])
+    twice = SPLIT_BG.nearest_from([pts[1], pts[1]])[1]  # two pursuers in one cell: the first
+    assert set(np.unique(twice)) == {0}
+
+
+def test_greedy_mode_assignment_matches_the_per_pursuer_rows() -> None:
+    """The multi-source greedy assignment equals the old one from every pursuer's row."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        free = np.flatnonzero(SPLIT_BG.node_x_m > 0)
+        pts = [SPLIT_BG.xy(int(n)) for n in rng.choice(free, 4, replace=False)]
+        modes = [int(n) for n in rng.choice(free, 4, replace=False)]
+        rows = SPLIT_BG.distances_from(pts)
+        left, want = list(range(4)), []
+        for m in modes:
+            k = min(left, key=lambda i: (rows[i, m], i))
+            left.remove(k)
+            want.append(k)
+        assert policies._nearest_free(SPLIT_BG, pts, modes) == want
+
+
+def test_the_hiding_prior_is_computed_once_per_belief_grid() -> None:
+    """Search decisions on one belief grid reuse the hiding path lengths; a rebuilt grid
+    (a map that grew) gets its own."""
+    team = {P1: (2.0, 1.0), P2: (3.0, 5.0)}
+    igm = game("improved-global-max")
+    first = policies.decide(igm, CELLS, TWO, team, P1, tracking=False)
+    assert first.hiding is not None and first.hiding_cells is CELLS
+    moved = {P1: (4.0, 2.0), P2: (3.0, 4.0)}
+    again = policies.decide(igm, CELLS, TWO, moved, P1, tracking=False, previous=first)
+    assert again.hiding is first.hiding
+    rebuilt = bel.build_belief_grid(GRID, PLANNER, 0.4)
+    other = policies.decide(igm, rebuilt, TWO, moved, P1, tracking=False, previous=again)
+    assert other.hiding is not first.hiding and other.hiding_cells is rebuilt
+    assert other.hiding == pytest.approx(first.hiding)  # same origins, same building
