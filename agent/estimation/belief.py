@@ -142,7 +142,13 @@ def build_belief_grid(
     H, W = -(-h // f), -(-w // f)
     pr, pc = np.unravel_index(planner.cell_of_node, planner.shape)
     block = (pr // f) * W + (pc // f)
-    cells, block_node = np.unique(block, return_inverse=True)
+    # the occupied blocks in order and each node's block rank: a scatter and a cumulative
+    # sum (the blocks are bounded by the grid), where np.unique would sort
+    used = np.zeros(H * W, dtype=bool)
+    used[block] = True
+    cells = np.flatnonzero(used)
+    rank = np.cumsum(used) - 1
+    block_node = rank[block]
     n = len(cells)
     node_of_cell = np.full((H, W), -1, dtype=np.int64)
     node_of_cell.ravel()[cells] = np.arange(n)
@@ -152,9 +158,12 @@ def build_belief_grid(
     g = planner.graph.tocoo()
     a, b = block_node[g.row], block_node[g.col]
     cross = a != b
-    # unique (a, b) pairs in lexicographic order, as one int64 key (np.unique(axis=0) sorts
-    # structured rows, ~20x slower)
-    ia, ib = np.divmod(np.unique(a[cross].astype(np.int64) * n + b[cross]), n)
+    # unique (a, b) pairs in lexicographic order: the structure of a sparse matrix of the
+    # pairs (duplicates summed in linear time), not a sort of every planning edge
+    pairs = csr_matrix((np.ones(int(cross.sum()), np.int32), (a[cross], b[cross])), shape=(n, n))
+    pairs.sum_duplicates()
+    ia = np.repeat(np.arange(n), np.diff(pairs.indptr))
+    ib = pairs.indices.astype(np.int64)
     ra, ca = np.divmod(cells[ia], W)
     rb, cb = np.divmod(cells[ib], W)
     wt = np.where((ra != rb) & (ca != cb), 0.5, 1.0) / _W_FULL
@@ -180,7 +189,8 @@ def build_belief_grid(
         res, planner.origin_x_m, planner.origin_y_m, node_of_cell, cells, xs, ys,
         np.asarray(idx, dtype=np.int64), lap, graph, occ, occ_node, occ_res, pad,
         0.5 * evader_speed_mps**2 * PERSISTENCE_S,
-        zlib.crc32(np.asarray([H, W, *cells], dtype="<u4").tobytes(), zlib.crc32(f"{res:.4f}".encode())) or 1,
+        zlib.crc32(np.concatenate(([H, W], cells)).astype("<u4").tobytes(), zlib.crc32(f"{res:.4f}".encode()))
+        or 1,
         _unknown_cells(planner, block_node, n),
     )
 
@@ -205,7 +215,11 @@ def _occlusion_grid(
     h, w = -(-occ.shape[0] // f), -(-occ.shape[1] // f)
     padded = np.zeros((h * f, w * f), dtype=bool)
     padded[: occ.shape[0], : occ.shape[1]] = occ
-    coarse = np.asarray(padded.reshape(h, f, w, f).any(axis=(1, 3)), dtype=np.uint8)
+    coarse = np.zeros((h, w), dtype=bool)
+    for dr in range(f):  # any wall in the block: f*f strided views, not a 4-d reduction
+        for dc in range(f):
+            coarse |= padded[dr::f, dc::f]
+    coarse = coarse.astype(np.uint8)
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     coarse = cv2.dilate(coarse, cross).astype(bool)
     res = f * grid.resolution_m

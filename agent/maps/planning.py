@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import binary_dilation, distance_transform_edt
@@ -153,6 +154,41 @@ def _nearest_set(mask: NDArray[np.bool_], row: int, col: int) -> tuple[int, int]
     return int(rr[i] + r0), int(cc[i] + c0)
 
 
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+"""The 8 neighbours in row-major order: a node's neighbours come out sorted by node index."""
+
+
+def _block_mean(mask: NDArray[np.bool_], step: int) -> NDArray[np.float32]:
+    """The fraction of set cells in each ``step`` x ``step`` block (OpenCV's area resampling:
+    exact for 0/1 values, one pass instead of a strided numpy reduction)."""
+    h, w = mask.shape[0] // step, mask.shape[1] // step
+    return np.asarray(cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA))
+
+
+def _grid_graph(
+    reach: NDArray[np.bool_], node_of_cell: NDArray[np.int64], penalty: NDArray[np.float64], res: float
+) -> csr_matrix:
+    """The 8-connected graph of the ``reach`` cells (numbered by ``node_of_cell``): an edge's
+    cost is its length times the mean of its two cells' ``penalty``; symmetric, so queries can
+    run directed (scipy symmetrises on every undirected call). Built straight in CSR form:
+    row-major neighbours are already in index order, so nothing is sorted."""
+    w = reach.shape[1]
+    # node numbers and penalties on a grid padded by one unreachable cell: a neighbour is an
+    # offset in the flat array, gathered for every node at once
+    nodes = np.pad(node_of_cell, 1, constant_values=-1).ravel()
+    pen = np.pad(penalty, 1).ravel()
+    at = np.flatnonzero(nodes >= 0)
+    offsets = np.array([dr * (w + 2) + dc for dr, dc in _NEIGHBOURS])
+    lengths = np.array([res * math.hypot(dr, dc) * 0.5 for dr, dc in _NEIGHBOURS])
+    there = at[:, None] + offsets[None, :]
+    nbr = nodes[there]
+    ok = nbr >= 0
+    wt = lengths[None, :] * (pen[at][:, None] + pen[there])
+    indptr = np.concatenate(([0], np.cumsum(ok.sum(axis=1))))
+    n = len(at)
+    return csr_matrix((wt[ok], nbr[ok], indptr), shape=(n, n))
+
+
 def build_planning_grid(
     grid: OccupancyGrid,
     robot_radius_m: float,
@@ -198,33 +234,15 @@ def build_planning_grid(
     node_of_cell = np.full((h, w), -1, dtype=np.int64)
     cells = np.flatnonzero(reach.ravel())
     node_of_cell.ravel()[cells] = np.arange(len(cells))
-    rows, cols, wts = [], [], []
     penalty = 1.0 + 2.0 * np.clip(1.0 - clear / 1.0, 0.0, 1.0) + SOFT_PENALTY * ~trav
     unknown = None
     if unknown_cost is not None:
         # a cell is unknown when most of it is and no wall is in it: a thin wall seen from one
         # side leaves the cells it runs through half unknown, and those are walls, not frontiers
-        blocks = grid.data[: h * step, : w * step].reshape(h, step, w, step)
-        unknown = ((blocks == UNKNOWN).mean(axis=(1, 3)) >= 0.5) & ~(blocks >= 50).any(axis=(1, 3))
+        fine = grid.data[: h * step, : w * step]
+        unknown = (_block_mean(fine == UNKNOWN, step) >= 0.5) & (_block_mean(fine >= 50, step) == 0.0)
         penalty = penalty * np.where(unknown, unknown_cost, 1.0)
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        r0, r1 = max(0, -dr), h - max(0, dr)
-        c0, c1 = max(0, -dc), w - max(0, dc)
-        both = reach[r0:r1, c0:c1] & reach[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
-        ra, ca = np.nonzero(both)
-        ra, ca = ra + r0, ca + c0
-        rb, cb = ra + dr, ca + dc
-        length = res * math.hypot(dr, dc)
-        rows.append(node_of_cell[ra, ca])
-        cols.append(node_of_cell[rb, cb])
-        wts.append(length * 0.5 * (penalty[ra, ca] + penalty[rb, cb]))
-    n = len(cells)
-    src, dst, wt = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
-    # stored symmetric so queries can run directed (scipy symmetrizes on every undirected call)
-    graph = csr_matrix(
-        (np.concatenate([wt, wt]), (np.concatenate([src, dst]), np.concatenate([dst, src]))),
-        shape=(n, n),
-    )
+    graph = _grid_graph(reach, node_of_cell, penalty, res)
     _, idx = distance_transform_edt(~reach, return_indices=True)
     return PlanningGrid(
         res, grid.origin_x_m, grid.origin_y_m, trav & reach, reach, clear,
