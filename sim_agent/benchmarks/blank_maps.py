@@ -16,7 +16,10 @@ capture counts as the time limit, so the median is a lower bound when the rate i
 the mean explored fraction at 30/60/120/300 s (scored by the world against its true map; a
 game that ended earlier counts with its final fraction), robot-robot contacts and robot-wall
 stalls. A game that raises (a policy that is not implemented yet, say) is reported as an error
-in its cell; the others still run. Outputs in ``--out`` (default ``docs/benchmarks/``):
+in its cell; the others still run. The games run through :mod:`sim_agent.benchmarks.executor`
+(``--executor local``, a process pool of ``--workers``, by default; ``serial``; or ``dask`` on
+``--scheduler tcp://host:port`` or a local Dask cluster, the ``cluster`` extra) with the same
+tables whichever runs them. Outputs in ``--out`` (default ``docs/benchmarks/``):
 ``blank_maps_summary.csv``, ``blank_maps_games.csv`` (one row per game), ``blank_maps.png``
 (capture-time curves, blank solid and prior dashed, and coverage curves) and
 ``blank_maps_explore.csv``. Progress goes to stderr.
@@ -30,10 +33,8 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from agent.config import load_config
 from agent.maps.loader import BUILTIN_MAPS
+from sim_agent.benchmarks import executor
 from sim_agent.benchmarks.games import Row, _bootstrap, _data_dir, _short, _write_csv
 from sim_agent.run.lockstep import LockstepGame
 from sim_agent.world.referee import MARKS_S
@@ -74,21 +76,16 @@ class Cell:
 
 
 def play(cell: Cell, map_spec: str, seed: int, max_time_s: float, explore_target: float) -> Row:
-    """One lock-step game: the cell, the seed, the result's fields and the wall time; a game
-    that raises gives a row with its ``error`` (the benchmark goes on)."""
+    """One lock-step game: the cell, the seed, the result's fields and the wall time. It raises
+    when the game does; the executor turns that into the cell's error row (:func:`error_row`)."""
     row: Row = {**asdict(cell), "seed": seed, "error": ""}
     t0 = time.perf_counter()
-    try:
-        game = {"map": map_spec, "max_time_s": max_time_s, "policy": cell.policy,
-                "prior_map": map_spec if cell.prior else None}
-        if cell.part == "explore":
-            game |= {"evader_policy": "none", "explore_target": explore_target}
-        cfg = load_config(None, sim={"seed": seed, "pursuers": cell.pursuers}, game=game)
-        result = LockstepGame(cfg, localization=cell.localization).run()
-    except Exception as e:  # one broken cell must not take the benchmark down
-        row["error"] = f"{type(e).__name__}: {e}".splitlines()[0][:200]
-        row["wall_s"] = round(time.perf_counter() - t0, 3)
-        return row
+    game = {"map": map_spec, "max_time_s": max_time_s, "policy": cell.policy,
+            "prior_map": map_spec if cell.prior else None}
+    if cell.part == "explore":
+        game |= {"evader_policy": "none", "explore_target": explore_target}
+    cfg = load_config(None, sim={"seed": seed, "pursuers": cell.pursuers}, game=game)
+    result = LockstepGame(cfg, localization=cell.localization).run()
     row["wall_s"] = round(time.perf_counter() - t0, 3)
     r = asdict(result)
     for key in ("captured", "capture_time_s", "reason", "sim_time_s", "explored_fraction", "explore_time_s",
@@ -98,6 +95,17 @@ def play(cell: Cell, map_spec: str, seed: int, max_time_s: float, explore_target
         at = r["explored_fraction_at"].get(key)
         row[f"explored_{key}s"] = at if at is not None else r["explored_fraction"]  # ended before
     return row
+
+
+def error_row(cell: Cell, seed: int, out: executor.Outcome) -> Row:
+    """The row of a game that raised (or whose worker died): the cell, the seed, the error."""
+    return {**asdict(cell), "seed": seed, "error": out.error[:200], "wall_s": round(out.wall_s, 3)}
+
+
+def _label(cell: Cell, seed: int) -> str:
+    """A game's name in progress and failure lines."""
+    maps = "prior" if cell.prior else "blank"
+    return f"{cell.part}/{cell.map}/{maps}/{cell.pursuers}p/{cell.policy}/{cell.localization}/seed {seed}"
 
 
 def resolve_maps(maps: list[str]) -> list[tuple[str, str]]:
@@ -282,8 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-time", type=float, default=MAX_TIME_S, help="game time limit in s (default 600)")
     p.add_argument("--explore-target", type=float, default=0.9,
                    help="explored fraction that ends an exploration game (default 0.9)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 2,
-                   help="parallel games (default: all cores)")
+    executor.add_arguments(p, ("--workers", "--jobs"))  # --jobs: this benchmark's older spelling
     p.add_argument("--merge", nargs="+", type=Path, metavar="DIR",
                    help="no games: re-make the tables and plot from earlier runs' blank_maps_games.csv")
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks"),
@@ -291,34 +298,30 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.merge:
         return merge(args.merge, args.out, args.max_time)
+    run_on = executor.from_args(args, p)
     parts = set(args.only or PARTS)
     slam_seeds = args.slam_seeds if args.slam_seeds is not None else min(10, args.seeds)
     todo = cells(resolve_maps(args.maps), args.policies, parts)
     if not todo:
         print("blank_maps: nothing to play", file=sys.stderr)
         return 2
-    jobs = [
+    games = [
         (c, spec, seed) for c, spec in todo for seed in range(slam_seeds if c.part == "slam" else args.seeds)
     ]
-    jobs.sort(key=lambda j: LONGEST_FIRST.index(j[0].part))  # stable: no idle workers at the end
+    games.sort(key=lambda g: LONGEST_FIRST.index(g[0].part))  # stable: no idle workers at the end
+    jobs = [
+        executor.Job((c, seed), play, (c, spec, seed, args.max_time, args.explore_target), _label(c, seed))
+        for c, spec, seed in games
+    ]
     groups: dict[Cell, list[Row]] = {c: [] for c, _ in todo}
     t0 = time.perf_counter()
-    tty = sys.stderr.isatty()
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = [
-            pool.submit(play, c, spec, seed, args.max_time, args.explore_target) for c, spec, seed in jobs
-        ]
-        for k, fut in enumerate(as_completed(futures), 1):
-            row = fut.result()
-            groups[Cell(*(row[f.name] for f in fields(Cell)))].append(row)
-            el = time.perf_counter() - t0
-            line = f"  games {k}/{len(jobs)}  {el:.0f} s elapsed, ~{el / k * (len(jobs) - k):.0f} s left "
-            if tty:
-                print("\r" + line, end="", file=sys.stderr, flush=True)
-            elif k % max(1, len(jobs) // 20) == 0 or k == len(jobs):
-                print(line, file=sys.stderr, flush=True)
-    if tty:
-        print(file=sys.stderr)
+    try:
+        outcomes = executor.run_all(jobs, run_on)
+    except executor.ExecutorError as e:
+        print(f"{p.prog}: {e}", file=sys.stderr)
+        return 2
+    for (cell, seed), out in outcomes.items():  # in job order, not finishing order
+        groups[cell].append(out.value if out.ok else error_row(cell, seed, out))
     _report(groups, args.out, args.max_time)
     print(f"{len(jobs)} games in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -20,6 +20,12 @@ included), robot-wall stalls and the minimum pursuer separation. It writes ``sum
 (the table), ``games.csv`` (one row per game) and ``capture_times.png`` (capture-time
 distributions per policy) to ``--out``. Progress goes to stderr.
 
+The games run through :mod:`sim_agent.benchmarks.executor`: ``--executor local`` (a process pool
+of ``--workers``, the default), ``serial`` (this process) or ``dask`` (a Dask cluster at
+``--scheduler tcp://host:port``, or a local one; the ``cluster`` extra). The tables are the same
+for every executor. A game that raises is reported and left out (its configuration has fewer
+games); the missing games are listed and written to ``failed_games.csv``, and the exit status is 1.
+
 Quick run: ``python -m sim_agent.benchmarks.games --games 4 --map-games 2``.
 """
 
@@ -31,7 +37,6 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +45,7 @@ import numpy as np
 
 from agent.config import PURSUIT_POLICIES, load_config
 from agent.maps.loader import BUILTIN_MAPS
+from sim_agent.benchmarks import executor
 from sim_agent.run.lockstep import LockstepGame
 
 REPO = Path(__file__).resolve().parents[2]
@@ -208,39 +214,58 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", action="append", choices=["default", "maps", "three"],
                    help="play only these parts (repeatable; default all)")
     p.add_argument("--max-time", type=float, default=300.0, help="game time limit in s (default 300)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
-                   help="parallel games (default: all cores)")
+    executor.add_arguments(p)
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     args = p.parse_args(argv)
+    run_on = executor.from_args(args, p)
     parts = set(args.only or ["default", "maps", "three"])
     setups = _setups(args.maps, args.policies, parts)
     jobs = [
-        (s, spec, seed)
+        executor.Job((s, seed), play, (s, spec, seed, args.max_time), _label(s, seed))
         for s, spec in setups
         for seed in range(args.games if s.scenario == "default" else args.map_games)
     ]
     groups: dict[Setup, list[Row]] = {s: [] for s, _ in setups}
+    failed: list[tuple[Setup, int, str]] = []
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(play, s, spec, seed, args.max_time) for s, spec, seed in jobs]
-        for k, fut in enumerate(as_completed(futures), 1):
-            row = fut.result()
-            groups[Setup(*(row[f] for f in ("scenario", "map", "pursuers", "evader", "policy")))].append(row)
-            el = time.perf_counter() - t0
-            print(f"\r  games {k}/{len(jobs)}  {el:.0f} s elapsed, ~{el / k * (len(jobs) - k):.0f} s left ",
-                  end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+    try:
+        outcomes = executor.run_all(jobs, run_on)
+    except executor.ExecutorError as e:
+        print(f"{p.prog}: {e}", file=sys.stderr)
+        return 2
+    for (setup, seed), out in outcomes.items():  # in job order, not finishing order
+        if out.ok:
+            groups[setup].append(out.value)
+        else:
+            failed.append((setup, seed, out.error))
     for rows in groups.values():
         rows.sort(key=lambda r: r["seed"])
     lines = [summarise(s, rows, args.max_time) for s, rows in groups.items()]
     args.out.mkdir(parents=True, exist_ok=True)
     _print_table(lines, args.max_time)
     _write_csv(args.out / "summary.csv", lines)
-    _write_csv(args.out / "games.csv", [r for s in groups for r in groups[s]])
+    games = [r for s in groups for r in groups[s]]
+    wrote = ["summary.csv", "capture_times.png"]
+    if games:
+        _write_csv(args.out / "games.csv", games)
+        wrote.insert(1, "games.csv")
     _plot(args.out / "capture_times.png", groups, args.max_time)
-    print(f"{len(jobs)} games in {time.perf_counter() - t0:.0f} s; wrote {args.out}/summary.csv, games.csv, "
-          "capture_times.png")
-    return 0
+    (args.out / "failed_games.csv").unlink(missing_ok=True)  # an earlier run's
+    if failed:
+        _write_csv(args.out / "failed_games.csv",
+                   [{**asdict(c), "seed": n, "error": e} for c, n, e in failed])
+        wrote.append("failed_games.csv")
+        print(f"{len(failed)} of {len(jobs)} games failed and are missing from the table:")
+        for s, n, e in failed:
+            print(f"  {_label(s, n)}: {e}")
+    print(f"{len(jobs) - len(failed)} games in {time.perf_counter() - t0:.0f} s; wrote "
+          + ", ".join(f"{args.out}/{w}" for w in wrote))
+    return 1 if failed else 0
+
+
+def _label(s: Setup, seed: int) -> str:
+    """A game's name in progress and failure lines."""
+    return f"{s.scenario}/{s.map}/{s.pursuers}p/{s.evader}/{s.policy}/seed {seed}"
 
 
 if __name__ == "__main__":

@@ -107,7 +107,8 @@ def play(
     prior_map: str | None = None,
 ) -> Measured:
     """One lock-step game, measured; ``explore``: no evader, a game that runs the whole
-    ``max_time_s`` (exploring all of the building, the target, is not met that soon), for fixed-length scaling runs."""
+    ``max_time_s`` (its target, all of the building explored, is not met that soon), for
+    fixed-length scaling runs."""
     game: dict[str, Any] = {"max_time_s": max_time_s, "prior_map": prior_map, "map": map_spec}
     if explore:
         game.update(evader_policy="none", explore_target=1.0)
