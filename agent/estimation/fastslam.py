@@ -23,13 +23,17 @@ gates can be tight. Set ``match=None`` for the plain odometry motion model.
 
 Use: ``state = init_slam(SlamConfig())`` then per scan
 ``state = slam_update(state, odom_delta, scan, rng)``; read :func:`best_pose`. Updates are
-pure: the input state is not modified (arrays are copied where they change). Units: m, rad.
+pure: the input state is not modified. The landmarks live in a copy-on-write store shared by
+the particles (:mod:`agent.estimation.slam_store`): a scan writes rows only for the landmarks
+it sees and the association looks only at landmarks near what is seen, so the cost of a scan
+does not grow with the map. Units: m, rad.
 
 This module is the filter's step; its parts sit below it, split along the math: the values
 (:mod:`agent.estimation.slam_types`), the line landmark model and its EKFs
 (:mod:`agent.estimation.slam_landmarks`), data association
 (:mod:`agent.estimation.slam_association`), the pose proposal, weights and resampling
-(:mod:`agent.estimation.slam_particles`) and the array geometry they share
+(:mod:`agent.estimation.slam_particles`), the landmark store
+(:mod:`agent.estimation.slam_store`) and the array geometry they share
 (:mod:`agent.estimation.slam_geometry`).
 """
 
@@ -57,6 +61,7 @@ from agent.estimation.slam_particles import (
     select_particles,
     world_motion_cov,
 )
+from agent.estimation.slam_store import LandmarkStore, empty_store, writable
 from agent.estimation.slam_types import History, LineMap, SlamConfig, SlamState
 from agent.types import LaserScan, Pose2
 
@@ -67,13 +72,11 @@ def init_slam(config: SlamConfig | None = None, pose: Pose2 | None = None) -> Sl
     p = cfg.n_particles
     start = pose or Pose2(0.0, 0.0, 0.0)
     poses = np.tile([start.x_m, start.y_m, start.theta_rad], (p, 1))
-    m = 16
+    store = empty_store()
     return SlamState(
         config=cfg, poses=poses, log_w=np.full(p, -math.log(p)), score=np.zeros(p),
-        lm_mu=np.zeros((p, m, 2)), lm_cov=np.tile(np.eye(2), (p, m, 1, 1)),
-        lm_ends=np.zeros((p, m, 2, 2)), lm_hits=np.zeros((p, m), np.int32),
-        lm_born=np.zeros((p, m), np.int32), lm_valid=np.zeros((p, m), bool),
-        n_slots=np.zeros(p, np.intp), pending=np.zeros(3), step=0, n_eff=float(p),
+        lm_row=np.zeros((p, 0), np.int32), store=store, n_rows=store.n_rows,
+        version=store.version, pending=np.zeros(3), step=0, n_eff=float(p),
         resampled=False,
         history=History(poses.copy(), np.arange(p), None) if cfg.keep_trajectory else None,
     )
@@ -90,13 +93,13 @@ def slam_update(
     odometry is first refined by registering the scan on the points of the last processed
     scans, and the motion noise becomes the (much smaller) registration noise."""
     cfg = state.config
-    lines = extract_lines(scan, cfg.lines)
     if cfg.match is None:
-        return slam_update_lines(state, odom_delta, lines, rng)
+        return slam_update_lines(state, odom_delta, extract_lines(scan, cfg.lines), rng)
     delta = _pending_delta(state, odom_delta)
     if _skip(state, delta):
         return _skipped(state, delta)
     pts = scan_points(scan, cfg.lines)
+    lines = extract_lines(scan, cfg.lines, pts)
     cov_u = motion_covariance(delta, cfg)
     if state.ref is not None:
         refined, info = register_scans(state.ref, pts, delta, cov_u, cfg.match)
@@ -158,14 +161,18 @@ def _filter_step(
     nz = len(lines)
     z = np.column_stack((lines.rho, lines.alpha)) if nz else np.zeros((0, 2))
     r = cfg.fit_cov_scale**2 * lines.cov + np.diag([cfg.sigma_rho_m**2, cfg.sigma_alpha_rad**2])
+    # room for this scan's rows (update, merge and new: at most P each per observation);
+    # lm_row is this step's own copy, repointed in place below
+    store, lm_row = writable(state.store, state.version, state.lm_row, state.n_rows,
+                             3 * p * nz, nz)
+    state = replace(state, store=store, lm_row=lm_row)
     assoc = associate(state, pred, pcov, z, r, lines.endpoints)
 
     # FastSLAM 2.0 proposal from the confirmed matches; matches that still disagree with
     # the proposal (clutter, a wrong correspondence) are dropped and the proposal redone
-    rows = np.arange(p)[:, None]
-    safe = np.where(assoc.use, assoc.landmark, 0)
-    mu, sig = state.lm_mu[rows, safe], state.lm_cov[rows, safe]  # (P, Z, ...)
-    confirmed = assoc.use & (state.lm_hits[rows, safe] >= cfg.min_hits)
+    safe = np.where(assoc.use, assoc.row, 0)
+    mu, sig = store.mu[safe], store.cov[safe]  # (P, Z, ...)
+    confirmed = assoc.use & (store.hits[safe] >= cfg.min_hits)
     prop = pose_proposal(pred, pcov, mu, sig, z, r, confirmed)
     bad = assoc.use & ~consistent(prop, mu, sig, z, r, cfg.new_landmark_mahal2)
     if (bad & confirmed).any():
@@ -184,24 +191,37 @@ def _filter_step(
               - 0.5 * np.log(rdet * cfg.new_landmark_cov_scale**2))  # (Z,)
     inc = prop.log_lik + (ll_new[None, :] * ~weighted).sum(axis=1)
 
-    out = update_landmarks(state, poses, assoc, z, r, lines.endpoints)
-    out = add_landmarks(out, poses, assoc, z, r, lines.endpoints)
-    out = merge_landmarks(out, assoc.merge)
-    stale = (out.lm_hits < cfg.min_hits) & (state.step - out.lm_born >= cfg.tentative_steps)
-    valid = out.lm_valid & ~stale
+    update_landmarks(store, lm_row, poses, assoc, z, r, lines.endpoints)
+    merge_landmarks(store, lm_row, assoc.merge)
+    lm_row = add_landmarks(store, lm_row, poses, assoc, z, r, lines.endpoints, state.step)
+    _drop_stale(store, lm_row, state.step - cfg.tentative_steps, cfg.min_hits)
+    store.version += 1
 
     log_w = state.log_w + inc
     log_w -= logsumexp(log_w)
     score = state.score + inc
     score -= score.max()
     n_eff = float(1.0 / np.exp(2.0 * log_w).sum())
-    out = replace(out, poses=poses, log_w=log_w, score=score, lm_valid=valid,
-                  pending=np.zeros(3), step=state.step + 1, n_eff=n_eff, resampled=False)
+    out = replace(state, poses=poses, log_w=log_w, score=score, lm_row=lm_row,
+                  n_rows=store.n_rows, version=store.version, pending=np.zeros(3),
+                  step=state.step + 1, n_eff=n_eff, resampled=False)
     parents = np.arange(p)
     if n_eff < cfg.resample_fraction * p:
         parents = low_variance_resample(np.exp(log_w), rng)
         out = select_particles(out, parents)
     return replace(out, history=push_history(state, out.poses, parents))
+
+
+def _drop_stale(store: LandmarkStore, lm_row: NDArray[np.int32], born: int, min_hits: int
+                ) -> None:
+    """Delete the tentative landmarks created at step ``born`` that were seen fewer than
+    ``min_hits`` times: exactly the ones reaching the tentative age now (hits only grow, so
+    older ones were decided before). Slots are in creation order, so they are one range."""
+    b = store.slot_born[:lm_row.shape[1]]
+    lo, hi = np.searchsorted(b, born, side="left"), np.searchsorted(b, born, side="right")
+    if hi > lo:
+        rows = lm_row[:, lo:hi]
+        rows[(rows >= 0) & (store.hits[np.maximum(rows, 0)] < min_hits)] = -1
 
 
 # ---------------------------------------------------------------- read-out
@@ -248,7 +268,8 @@ def best_trajectory(state: SlamState) -> NDArray[np.float64]:
 
 def best_map(state: SlamState) -> LineMap:
     """Confirmed landmarks (seen at least ``min_hits`` times) of the best particle."""
-    i = best_index(state)
-    keep = state.lm_valid[i] & (state.lm_hits[i] >= state.config.min_hits)
-    return LineMap(state.lm_mu[i, keep], state.lm_cov[i, keep], state.lm_ends[i, keep],
-                   state.lm_hits[i, keep])
+    st = state.store
+    rows = state.lm_row[best_index(state)]
+    rows = rows[rows >= 0]
+    rows = rows[st.hits[rows] >= state.config.min_hits]
+    return LineMap(st.mu[rows], st.cov[rows], st.ends[rows], st.hits[rows])

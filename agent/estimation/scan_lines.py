@@ -10,7 +10,6 @@ is much finer than the accumulator.
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 
@@ -131,22 +130,32 @@ class _Scan:
 def _split_runs(scan: _Scan, idx: NDArray[np.intp], alpha: float, config: LineConfig
                 ) -> list[NDArray[np.intp]]:
     """Split inlier indices (beam order) where consecutive points are further apart than
-    a few expected spacings r·dphi/|cos(incidence)|, clipped to [min_gap, max_gap]."""
-    if len(idx) < 2:
-        return [idx]
-    d = np.diff(scan.pts[idx], axis=0)
+    a few expected spacings r·dphi/|cos(incidence)|, clipped to [min_gap, max_gap]; keep
+    only the runs that could be a line (``min_points`` points spanning ``min_length_m``),
+    decided for all runs at once: most runs of a Hough candidate are short fragments."""
+    if len(idx) < config.min_points:
+        return []
+    p = scan.pts[idx]
+    d = p[1:] - p[:-1]
     head = idx[:-1]
     incid = np.maximum(np.abs(np.cos(scan.bearing[head] - alpha)), 0.2)
-    limit = np.clip(config.gap_factor * scan.dphi * scan.r[head] / incid,
-                    config.min_gap_m, config.max_gap_m)
-    cuts = [0, *(np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 > limit**2) + 1).tolist(), len(idx)]
-    return [idx[a:b] for a, b in itertools.pairwise(cuts)]
+    limit = np.minimum(np.maximum(config.gap_factor * scan.dphi * scan.r[head] / incid,
+                                  config.min_gap_m), config.max_gap_m)
+    cut = np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 > limit**2) + 1
+    start = np.concatenate(([0], cut))
+    stop = np.concatenate((cut, [len(idx)]))
+    span = p[stop - 1] - p[start]
+    ok = ((stop - start >= config.min_points)
+          & (np.hypot(span[:, 0], span[:, 1]) >= config.min_length_m))
+    return [idx[a:b] for a, b in zip(start[ok].tolist(), stop[ok].tolist(), strict=True)]
 
 
-def extract_lines(scan: LaserScan, config: LineConfig | None = None) -> LineSet:
-    """Find the wall segments of ``scan`` (see the module docstring for conventions)."""
+def extract_lines(scan: LaserScan, config: LineConfig | None = None,
+                  points: NDArray[np.float64] | None = None) -> LineSet:
+    """Find the wall segments of ``scan`` (see the module docstring for conventions);
+    ``points``: its :func:`scan_points` when the caller has them already."""
     cfg = config or LineConfig()
-    pts = scan_points(scan, cfg)
+    pts = scan_points(scan, cfg) if points is None else points
     if len(pts) < cfg.min_points:
         return LineSet.empty()
     reach = float(np.abs(pts).max()) * math.sqrt(2.0) + cfg.rho_step_m
@@ -165,21 +174,21 @@ def extract_lines(scan: LaserScan, config: LineConfig | None = None) -> LineSet:
     )
     support = dist < cfg.candidate_inlier_m
     free = np.ones(len(pts), dtype=bool)
+    n_free = np.count_nonzero(support, axis=1)  # unclaimed support per candidate
     out: list[tuple[_Fit, NDArray[np.intp]]] = []
     c, misses = 0, 0
     while misses < cfg.max_misses:
         # next candidate that still has enough unclaimed support (one pass per line)
-        left = np.flatnonzero(np.count_nonzero(support[c:] & free, axis=1) >= cfg.min_points)
+        left = np.flatnonzero(n_free[c:] >= cfg.min_points)
         if len(left) == 0:
             break
         c += int(left[0])
         idx = np.flatnonzero(support[c] & free)
-        pieces = [
-            seg for run in _split_runs(sc, idx, float(cand[c, 1]), cfg)
-            for seg in _refine(sc, run, cfg)
-        ]
+        pieces = [seg for run in _split_runs(sc, idx, float(cand[c, 1]), cfg)
+                  for seg in _refine(sc, run, cfg)]
         misses = 0 if pieces else misses + 1
         for fit, used in _merge_collinear(pts, pieces, cfg):
+            n_free -= np.count_nonzero(support[:, used] & free[used], axis=1)
             free[used] = False
             out.append((fit, used))
         c += 1
@@ -209,20 +218,16 @@ def _length(pts: NDArray[np.float64], fit: _Fit, idx: NDArray[np.intp]) -> float
 
 def _refine(scan: _Scan, run: NDArray[np.intp], config: LineConfig
             ) -> list[tuple[_Fit, NDArray[np.intp]]]:
-    """TLS-fit one run, drop its outliers, split again at the gaps that opens, and refit
-    each piece; keep the clean, long enough pieces."""
+    """TLS-fit one run (of ``min_points`` spanning ``min_length_m``, as
+    :func:`_split_runs` keeps), drop its outliers, split again at the gaps that opens, and
+    refit each piece; keep the clean, long enough pieces."""
     pts = scan.pts
-    if len(run) < config.min_points or math.dist(pts[run[0]], pts[run[-1]]) < config.min_length_m:
-        return []
     fit = fit_line_tls(pts[run], config.sigma_floor_m)
     n = np.array([math.cos(fit.alpha), math.sin(fit.alpha)])
     resid = np.abs(pts[run] @ n - fit.rho)
     keep = run[resid <= max(config.inlier_sigmas * fit.rms, 2.0 * config.sigma_floor_m)]
     out = []
     for piece in _split_runs(scan, keep, fit.alpha, config):
-        if len(piece) < config.min_points or (
-                math.dist(pts[piece[0]], pts[piece[-1]]) < config.min_length_m):
-            continue
         f = fit_line_tls(pts[piece], config.sigma_floor_m)
         if f.rms <= config.max_rms_m and _length(pts, f, piece) >= config.min_length_m:
             out.append((f, piece))

@@ -16,8 +16,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.estimation.slam_geometry import LOG_2PI, inv2, wrap
-from agent.estimation.slam_landmarks import line_jacobians, predict_line
+from agent.estimation.slam_geometry import LOG_2PI, wrap
+from agent.estimation.slam_landmarks import innovation_cov, mahalanobis2
 from agent.estimation.slam_types import History, SlamConfig, SlamState
 
 
@@ -71,22 +71,31 @@ def pose_proposal(
     and log_lik = log N(nu; 0, blockdiag(Q) + G P Gᵀ), evaluated with the matrix
     determinant lemma and Woodbury identity so only 2 x 2 and 3 x 3 matrices are inverted.
     """
-    h, g = line_jacobians(mu, pred[:, None, :])
-    qinv, qdet = inv2(h @ sig @ h.transpose(0, 1, 3, 2) + r[None])
+    x, y = pred[:, 0, None], pred[:, 1, None]
+    ca, sa = np.cos(mu[..., 1]), np.sin(mu[..., 1])  # (P, Z)
+    q00, q01, q11 = innovation_cov(ca, sa, pred[:, None, :], sig, r[None])
+    qdet = q00 * q11 - q01 * q01
     w = mask.astype(np.float64)
-    qinv = qinv * w[..., None, None]
-    zhat = predict_line(mu, pred[:, None, :])
-    nu = np.stack((z[None, :, 0] - zhat[..., 0], wrap(z[None, :, 1] - zhat[..., 1])), -1)
-    nu = nu * w[..., None]
-    gtq = g.transpose(0, 1, 3, 2) @ qinv  # (P, Z, 3, 2)
-    lam = np.linalg.inv(pcov) + (gtq @ g).sum(axis=1)
-    b = np.einsum("pzij,pzj->pi", gtq, nu)
+    i00, i01, i11 = w * q11 / qdet, -w * q01 / qdet, w * q00 / qdet  # masked Q⁻¹
+    nu0 = w * (z[None, :, 0] - (mu[..., 0] - x * ca - y * sa))
+    nu1 = w * wrap(z[None, :, 1] - (mu[..., 1] - pred[:, 2, None]))
+    u0, u1 = i00 * nu0 + i01 * nu1, i01 * nu0 + i11 * nu1  # Q⁻¹ nu
+    # Σ Gᵀ Q⁻¹ G and Σ Gᵀ Q⁻¹ nu with G = [[-cos α, -sin α, 0], [0, 0, -1]], written out
+    info = np.empty((len(pred), 3, 3))
+    info[:, 0, 0] = (i00 * ca * ca).sum(axis=1)
+    info[:, 0, 1] = info[:, 1, 0] = (i00 * ca * sa).sum(axis=1)
+    info[:, 1, 1] = (i00 * sa * sa).sum(axis=1)
+    info[:, 0, 2] = info[:, 2, 0] = (i01 * ca).sum(axis=1)
+    info[:, 1, 2] = info[:, 2, 1] = (i01 * sa).sum(axis=1)
+    info[:, 2, 2] = i11.sum(axis=1)
+    b = -np.stack(((ca * u0).sum(axis=1), (sa * u0).sum(axis=1), u1.sum(axis=1)), axis=-1)
+    lam = np.linalg.inv(pcov) + info
     cov = np.linalg.inv(lam)
     cov = 0.5 * (cov + cov.transpose(0, 2, 1))
     shift = np.einsum("pij,pj->pi", cov, b)
     mean = pred + shift
     mean[:, 2] = wrap(mean[:, 2])
-    maha = np.einsum("pzi,pzij,pzj->p", nu, qinv, nu) - np.einsum("pi,pi->p", b, shift)
+    maha = (nu0 * u0 + nu1 * u1).sum(axis=1) - np.einsum("pi,pi->p", b, shift)
     logdet = ((np.log(qdet) + 2.0 * LOG_2PI) * w).sum(axis=1)
     logdet += np.linalg.slogdet(pcov)[1] + np.linalg.slogdet(lam)[1]
     return Proposal(mean, cov, -0.5 * (maha + logdet))
@@ -98,13 +107,13 @@ def consistent(
 ) -> NDArray[np.bool_]:
     """(P, Z): does each observation agree with its landmark at the proposal (within
     ``gate``, Mahalanobis² under H Σ Hᵀ + G Σx Gᵀ + R)?"""
-    h, g = line_jacobians(mu, prop.mean[:, None, :])
-    cov = (h @ sig @ h.transpose(0, 1, 3, 2) + r[None]
-           + g @ prop.cov[:, None] @ g.transpose(0, 1, 3, 2))
-    zhat = predict_line(mu, prop.mean[:, None, :])
-    nu = np.stack((z[None, :, 0] - zhat[..., 0], wrap(z[None, :, 1] - zhat[..., 1])), -1)
-    inv, _ = inv2(cov)
-    return np.einsum("pzi,pzij,pzj->pz", nu, inv, nu) < gate
+    pose = prop.mean[:, None, :]
+    ca, sa = np.cos(mu[..., 1]), np.sin(mu[..., 1])
+    nu0 = z[None, :, 0] - (mu[..., 0] - pose[..., 0] * ca - pose[..., 1] * sa)
+    nu1 = wrap(z[None, :, 1] - (mu[..., 1] - pose[..., 2]))
+    d2, _ = mahalanobis2(nu0, nu1, *innovation_cov(ca, sa, pose, sig, r[None],
+                                                   prop.cov[:, None]))
+    return d2 < gate
 
 
 def push_history(state: SlamState, poses: NDArray[np.float64], parents: NDArray[np.intp]) -> History | None:
@@ -130,11 +139,10 @@ def low_variance_resample(weights: NDArray[np.float64], rng: np.random.Generator
 
 
 def select_particles(state: SlamState, idx: NDArray[np.intp]) -> SlamState:
-    """The particle set made of copies of particles ``idx``, with uniform weights."""
+    """The particle set made of copies of particles ``idx``, with uniform weights. Only the
+    (P, S) slot index is copied: copies share their landmarks' rows until they update them."""
     n = len(idx)
     return replace(
         state, poses=state.poses[idx], log_w=np.full(n, -math.log(n)), score=state.score[idx],
-        lm_mu=state.lm_mu[idx], lm_cov=state.lm_cov[idx], lm_ends=state.lm_ends[idx],
-        lm_hits=state.lm_hits[idx], lm_born=state.lm_born[idx], lm_valid=state.lm_valid[idx],
-        n_slots=state.n_slots[idx], resampled=True,
+        lm_row=state.lm_row[idx], resampled=True,
     )

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from agent.estimation.scan_lines import LineConfig
 from agent.estimation.scan_match import MatchConfig, ScanRef
+from agent.estimation.slam_store import LandmarkStore
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +48,9 @@ class SlamConfig:
     new_landmark_mahal2: float = 9.21  # chi² (2 dof, 99 %): above it for all, a new landmark
     new_landmark_cov_scale: float = 4.0
     overlap_gap_m: float = 2.0  # an observed segment must come this close to the landmark's
+    # extent along its line; and their boxes this close (m), which lets the association look
+    # only at landmarks near what is seen (matches passing the other gates are far closer)
+    near_margin_m: float = 3.5
     min_hits: int = 2  # landmarks seen fewer times than this ...
     tentative_steps: int = 5  # ... this many updates after creation are deleted (clutter)
     min_update_trans_m: float = 0.0  # below both, odometry is accumulated and the scan skipped
@@ -67,28 +71,26 @@ class History:
 
 @dataclass(frozen=True, slots=True)
 class SlamState:
-    """Particle set. P particles, M landmark slots per particle (``lm_valid`` marks used ones).
+    """Particle set. P particles, S landmark slots (see :mod:`agent.estimation.slam_store`).
 
     ``poses`` (P, 3) x, y, theta; ``log_w`` (P,) normalised log weights; ``score`` (P,)
     accumulated log likelihood that ranks particles (kept through resampling, as GMapping);
-    ``lm_mu`` (P, M, 2) rho, alpha; ``lm_cov`` (P, M, 2, 2); ``lm_ends`` (P, M, 2, 2) segment
-    ends in the world, m; ``lm_hits``/``lm_born`` (P, M) observation count and creation step;
-    ``pending`` (3,) odometry not yet applied (robot frame); ``step`` processed updates;
-    ``history`` the ancestry for :func:`~agent.estimation.fastslam.best_trajectory` (about
-    1 kB per call at 30 particles; ``keep_trajectory=False`` drops it).
+    ``lm_row`` (P, S) each particle's row of ``store`` per slot (-1: none); ``n_rows`` and
+    ``version`` this state's view of the shared store; ``pending`` (3,) odometry not yet
+    applied (robot frame); ``step`` processed updates; ``history`` the ancestry for
+    :func:`~agent.estimation.fastslam.best_trajectory` (about 1 kB per call at 30 particles;
+    ``keep_trajectory=False`` drops it). The ``lm_*`` properties gather dense (P, S, ...)
+    views of the landmarks (for inspection; the filter reads rows).
     """
 
     config: SlamConfig
     poses: NDArray[np.float64]
     log_w: NDArray[np.float64]
     score: NDArray[np.float64]
-    lm_mu: NDArray[np.float64]
-    lm_cov: NDArray[np.float64]
-    lm_ends: NDArray[np.float64]
-    lm_hits: NDArray[np.int32]
-    lm_born: NDArray[np.int32]
-    lm_valid: NDArray[np.bool_]
-    n_slots: NDArray[np.intp]
+    lm_row: NDArray[np.int32]
+    store: LandmarkStore
+    n_rows: int
+    version: int
     pending: NDArray[np.float64]
     step: int
     n_eff: float
@@ -100,10 +102,37 @@ class SlamState:
     def n_particles(self) -> int:
         return len(self.poses)
 
+    @property
+    def lm_valid(self) -> NDArray[np.bool_]:
+        """(P, S) which slots hold a landmark in each particle."""
+        return self.lm_row >= 0
+
+    @property
+    def lm_mu(self) -> NDArray[np.float64]:
+        """(P, S, 2) rho, alpha (zeros where no landmark)."""
+        return self.store.mu[np.maximum(self.lm_row, 0)]
+
+    @property
+    def lm_cov(self) -> NDArray[np.float64]:
+        """(P, S, 2, 2) covariances of (rho, alpha)."""
+        return self.store.cov[np.maximum(self.lm_row, 0)]
+
+    @property
+    def lm_ends(self) -> NDArray[np.float64]:
+        """(P, S, 2, 2) segment ends in the world, m."""
+        return self.store.ends[np.maximum(self.lm_row, 0)]
+
+    @property
+    def lm_hits(self) -> NDArray[np.int32]:
+        """(P, S) observation counts (0 where no landmark)."""
+        return self.store.hits[np.maximum(self.lm_row, 0)]
+
     def nbytes(self) -> int:
-        """Bytes held by the particle arrays (the ancestry list not included)."""
-        arrays = (self.poses, self.log_w, self.score, self.lm_mu, self.lm_cov, self.lm_ends,
-                  self.lm_hits, self.lm_born, self.lm_valid, self.n_slots)
+        """Bytes held by the particle arrays and the landmark rows and slots this state sees
+        (capacity not counted; the ancestry list not included)."""
+        st, n, s = self.store, self.n_rows, self.lm_row.shape[1]
+        arrays = (self.poses, self.log_w, self.score, self.lm_row, st.mu[:n], st.cov[:n],
+                  st.ends[:n], st.hits[:n], st.slot_box[:s], st.slot_born[:s])
         return sum(a.nbytes for a in arrays)
 
 
@@ -120,11 +149,13 @@ class LineMap:
 @dataclass(frozen=True, slots=True)
 class Association:
     """Per particle and observation: ``landmark`` slot (-1 none), ``use`` (matched and the
-    best match of its landmark), ``new`` (no landmark within the gate: create one).
+    best match of its landmark), ``new`` (no landmark within the gate: create one);
+    ``row`` (P, Z) the store row of ``landmark`` (0, the dummy, where none).
     ``merge`` (n, 3) rows (particle, kept slot, absorbed slot): landmarks that one
     observation matched together and that agree with each other, i.e. duplicates."""
 
     landmark: NDArray[np.intp]
+    row: NDArray[np.intp]
     use: NDArray[np.bool_]
     new: NDArray[np.bool_]
     merge: NDArray[np.intp]

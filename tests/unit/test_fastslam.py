@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,12 @@ from agent.estimation.scan_lines import LineSet
 from agent.estimation.slam_association import associate
 from agent.estimation.slam_eval import ate, relative
 from agent.estimation.slam_geometry import compose, wrap
-from agent.estimation.slam_landmarks import init_line, line_jacobians, predict_line
+from agent.estimation.slam_landmarks import (
+    init_line,
+    line_jacobians,
+    predict_line,
+    with_landmarks,
+)
 from agent.estimation.slam_particles import low_variance_resample, motion_covariance, pose_proposal
 from agent.estimation.slam_types import SlamConfig, SlamState
 from agent.maps.grid import FREE, OCCUPIED, UNKNOWN
@@ -139,18 +143,10 @@ def _state_with(landmarks: list[tuple[float, float, float, float, float, float]]
                 sigma: float = 0.02) -> SlamState:
     """A one-particle state holding landmarks (rho, alpha, x0, y0, x1, y1), seen twice."""
     st = init_slam(SlamConfig(n_particles=1, match=None))
-    m = len(landmarks)
     arr = np.array(landmarks, dtype=float)
-    mu = np.zeros((1, 16, 2))
-    mu[0, :m] = arr[:, :2]
-    ends = np.zeros((1, 16, 2, 2))
-    ends[0, :m] = arr[:, 2:].reshape(m, 2, 2)
-    valid = np.zeros((1, 16), bool)
-    valid[0, :m] = True
-    cov = np.tile(np.eye(2) * sigma**2, (1, 16, 1, 1))
-    hits = np.full((1, 16), 2, np.int32)
-    return replace(st, lm_mu=mu, lm_cov=cov, lm_ends=ends, lm_valid=valid, lm_hits=hits,
-                   n_slots=np.array([m]))
+    m = len(arr)
+    return with_landmarks(st, arr[:, :2], np.tile(np.eye(2) * sigma**2, (m, 1, 1)),
+                          arr[:, 2:].reshape(m, 2, 2), np.full(m, 2))
 
 
 def _obs(rho: float, alpha: float, ends: list[list[float]]

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from agent.estimation.scan_lines import extract_lines, fit_line_tls
+from agent.estimation.carmen import read_carmen
+from agent.estimation.scan_lines import (
+    LineConfig,
+    _Scan,
+    _split_runs,
+    extract_lines,
+    fit_line_tls,
+    scan_points,
+)
 from agent.types import LaserScan, Pose2
 from tests.worlds import ROOM, raycast, raycast_walls
 
@@ -98,3 +108,52 @@ def test_no_returns_and_clutter_give_no_lines() -> None:
     rng = np.random.default_rng(4)
     noise = LaserScan(0.0, -math.pi / 2, math.pi / 180, rng.uniform(0.5, 6.0, 181), 30.0)
     assert len(extract_lines(noise)) <= 1
+
+
+def _plain_runs(pts: NDArray[np.float64], r: NDArray[np.float64], bearing: NDArray[np.float64],
+                dphi: float, idx: list[int], alpha: float, cfg: LineConfig) -> list[list[int]]:
+    """The gap split as a plain loop, keeping runs of min_points spanning min_length_m."""
+    runs: list[list[int]] = [[idx[0]]] if idx else []
+    for a, b in itertools.pairwise(idx):
+        incid = max(abs(math.cos(bearing[a] - alpha)), 0.2)
+        limit = min(max(cfg.gap_factor * dphi * r[a] / incid, cfg.min_gap_m), cfg.max_gap_m)
+        if math.dist(pts[a], pts[b]) > limit:
+            runs.append([])
+        runs[-1].append(b)
+    return [run for run in runs if len(run) >= cfg.min_points
+            and math.dist(pts[run[0]], pts[run[-1]]) >= cfg.min_length_m]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_split_runs_keeps_exactly_the_runs_a_plain_loop_keeps(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    walls = np.array([[-4, 2, -1, 2], [-0.8, 2.1, 3, 2.1], [3.5, 2, 6, 2], [2, -3, 2, -1]],
+                     dtype=float)
+    scan = raycast(walls, (0.0, 0.0, math.pi / 2), sigma=0.005, rng=rng)
+    cfg = LineConfig()
+    pts = scan_points(scan, cfg)
+    sc = _Scan(pts, np.hypot(pts[:, 0], pts[:, 1]), np.arctan2(pts[:, 1], pts[:, 0]),
+               abs(scan.angle_increment_rad))
+    idx = np.flatnonzero(rng.random(len(pts)) < 0.8)  # support with holes, as claimed points
+    alpha = float(rng.uniform(-math.pi, math.pi))
+    got = [run.tolist() for run in _split_runs(sc, idx, alpha, cfg)]
+    expect = _plain_runs(pts, sc.r, sc.bearing, sc.dphi, idx.tolist(), alpha, cfg)
+    assert got == expect and len(expect) >= 2
+
+
+@pytest.mark.parametrize(("log", "count", "rho_sum", "ends_sum", "points"), [
+    ("mit-csail/mit-csail.clf", 238, 894.0110505624069, 2849.3872578204396, 7257),
+    ("intel/intel.gfs.log", 270, 719.2763945563198, 2648.2179156148736, 8123),
+])
+def test_lines_of_real_scans_are_those_of_the_reference_extractor(
+        shared_dir: Path, log: str, count: int, rho_sum: float, ends_sum: float,
+        points: int) -> None:
+    """Pinned to the output of the extractor before its loop was restructured (the first 60
+    scans of each log): the restructuring changed the cost, not the lines."""
+    scans = [m.scan for m in read_carmen(shared_dir / "data/slam" / log, max_lasers=60).lasers]
+    lines = [extract_lines(s) for s in scans]
+    assert sum(len(x) for x in lines) == count
+    assert sum(float(x.rho.sum()) for x in lines) == pytest.approx(rho_sum, rel=1e-12)
+    assert sum(float(np.abs(x.endpoints).sum()) for x in lines) == pytest.approx(ends_sum,
+                                                                                 rel=1e-12)
+    assert sum(int(x.n_points.sum()) for x in lines) == points
