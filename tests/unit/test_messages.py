@@ -103,3 +103,59 @@ def test_wrong_shapes_never_raise_anything_but_message_error(d: dict[str, object
     d.setdefault("game", "g1")
     with contextlib.suppress(MessageError):
         wire.decode(msgpack.packb(d), "g1")
+
+
+# ---------------------------------------------------------------- map tiles and requests (issue 13)
+
+def _tiles_msg(n: int = 2) -> wire.MapTiles:
+    import numpy as np
+
+    keys = np.array([[-1, 0], [2, 3]][:n], dtype=np.int32).reshape(-1, 2)
+    tiles = np.arange(n * 16 * 16, dtype=np.int64).reshape(n, 16, 16).astype(np.int8)
+    return wire.MapTiles(P1, 4.5, 1.5, 7, 6, 0.05, 16, (-20, -5, 60, 70), keys, tiles)
+
+
+def test_map_tiles_and_requests_round_trip() -> None:
+    for msg in (_tiles_msg(), _tiles_msg(0), wire.MapRequest(P1, 1.0, None),
+                wire.MapRequest(P1, 1.0, RobotId(Role.PURSUER, 3), 12, 0.5)):
+        assert wire.decode(wire.encode(msg, "g1"), "g1") == msg
+
+
+def _raw_tiles(**over: object) -> bytes:
+    d = msgpack.unpackb(wire.encode(_tiles_msg(), "g1"))
+    d.update(over)
+    return msgpack.packb(d, use_bin_type=True)  # type: ignore[no-any-return]
+
+
+@pytest.mark.parametrize(
+    ("over", "match"),
+    [
+        ({"seq": -1}, "seq"),
+        ({"seq": True}, "seq"),
+        ({"base": 9}, "cannot end"),
+        ({"tile": 3}, "tile"),
+        ({"bounds": [0, 0, 0, 10]}, "bounds"),
+        ({"bounds": [0, 0, 1 << 13, 1 << 13]}, "bounds"),
+        ({"bounds": [100, 100, 200, 200]}, "outside"),
+        ({"n": 3}, "int16 pairs"),
+        ({"keys": b"\x00" * 8}, "twice"),
+        ({"cells": b"junk"}, "map cells"),
+        ({"cells": __import__("zlib").compress(bytes(10**6))}, "expected 512"),
+        ({"epoch": math.nan}, "finite"),
+        ({"res": 2.0}, "resolution"),
+    ],
+)
+def test_malformed_tiles_are_rejected_without_inflating(over: dict[str, object], match: str) -> None:
+    with pytest.raises(MessageError, match=match):
+        wire.decode(_raw_tiles(**over), "g1")
+
+
+TILE_KEYS = ["epoch", "seq", "base", "res", "tile", "bounds", "n", "keys", "cells", "target", "since"]
+
+
+@given(st.dictionaries(st.sampled_from(TILE_KEYS), VALUES, max_size=11),
+       st.sampled_from(["tiles", "map_request"]))
+def test_wrong_tile_shapes_never_raise_anything_but_message_error(d: dict[str, object], kind: str) -> None:
+    d.update({"v": wire.PROTOCOL_VERSION, "game": "g1", "from": "pursuer/1", "t": 1.0, "type": kind})
+    with contextlib.suppress(MessageError):
+        wire.decode(msgpack.packb(d), "g1")
