@@ -8,12 +8,19 @@
      seed; the SLAM trajectory is scored with ``intel.relations`` (Kümmerle et al.) and
      printed next to the published GMapping figure, the GMapping trajectory itself and the
      noisy odometry, on the same relations. ``intel.png`` is the map of the first seed.
-  3. Update time per scan (line extraction, registration and filter; median and p99) at
+  3. Front end side by side on the Intel log (:mod:`sim_agent.benchmarks.slam_frontend`):
+     our registration front end alone, KISS-ICP (the optional ``compare`` extra; ``--no-kiss``
+     skips it) and the full SLAM of part 2, on the same seeds and relations: relations
+     error (all, and at most 10 s apart between different scans) and CPU time per scan in
+     one table, also written as ``slam_frontend.csv`` (and per seed
+     ``slam_frontend_seeds.csv``) to ``--out``.
+  4. Update time per scan (line extraction, registration and filter; median and p99) at
      30 and 100 particles on the MIT log, and memory.
 
 Data default to ``../shared/data`` next to the repository (or ``$PE_SHARED_DIR/data``);
 output goes to ``--out`` (a temporary folder by default). Progress goes to stderr.
-Quick run: ``python -m sim_agent.benchmarks.slam --seeds 1 --timing-scans 300``.
+Quick run: ``python -m sim_agent.benchmarks.slam --seeds 1 --timing-scans 300``; the front-end
+table alone: ``python -m sim_agent.benchmarks.slam --only frontend --out DIR``.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ from agent.estimation.slam_geometry import compose
 from agent.estimation.slam_types import SlamConfig, SlamState
 from agent.maps.ros import save_ros_map
 from agent.types import Pose2
+from sim_agent.benchmarks.slam_frontend import Track, frontend_table, run_frontends
 
 INTEL_IPC_OFFSET_S = 976052857.337284  # gfs logger time -> ipc time of intel.relations
 GMAPPING_INTEL = "0.070 ± 0.083 m (Kümmerle et al. 2009, RBPF 50 particles, all 2984)"
@@ -129,22 +137,33 @@ def _row(name: str, score: RelationsScore) -> str:
     return f"  {name:<34} {score.summary()}"
 
 
-def bench_intel(data: Path, out: Path, config: SlamConfig, seeds: list[int]) -> None:
+def bench_intel(data: Path, out: Path, config: SlamConfig, seeds: list[int],
+                report: bool = True, frontend: bool = False, kiss: bool = True) -> None:
+    """Part 2 (with ``report``) and part 3 (with ``frontend``) on the same SLAM runs."""
     folder = data / "slam" / "intel"
     lasers = list(read_carmen(folder / "intel.gfs.log").lasers)
     rel = load_relations(folder / "intel.relations")
     stamps = np.array([m.stamp_s for m in lasers]) + INTEL_IPC_OFFSET_S
     ref = np.array([[m.pose.x_m, m.pose.y_m, m.pose.theta_rad] for m in lasers])
     rows: list[tuple[str, NDArray[np.float64]]] = [("GMapping trajectory (gfs log)", ref)]
+    odoms: dict[int, NDArray[np.float64]] = {}
+    slam_tracks: list[Track] = []
     for seed in seeds:
         odom = noisy_odometry(ref, np.random.default_rng(seed))
         run = run_slam(lasers, odom, config, seed, f"intel seed {seed}")
         traj = best_trajectory(run.state)[1:]
+        odoms[seed] = odom
+        slam_tracks.append(Track("our full SLAM", seed, traj, run.cpu_s))
         rows += [(f"noisy odometry, seed {seed}", odom), (f"line FastSLAM, seed {seed}", traj)]
         print(f"Intel seed {seed}: {run.total_s:.1f} s, ATE vs GMapping trajectory "
               f"{ate(traj[:, :2], ref[:, :2]).rmse_m:.3f} m", file=sys.stderr)
-        if seed == seeds[0]:
+        if seed == seeds[0] and report:
             save_map(lasers, traj, out, "intel")
+    if frontend:
+        tracks, notes = run_frontends(lasers, odoms, config, kiss)
+        frontend_table(tracks + slam_tracks, stamps, rel, out, notes)
+    if not report:
+        return
     print(f"Intel ({config.n_particles} particles), relations metric; published GMapping "
           f"{GMAPPING_INTEL}")
     for distinct, title in ((False, "all relations with both scans in the log"),
@@ -200,18 +219,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=5, help="Intel noise seeds (0..n-1)")
     ap.add_argument("--timing-scans", type=int, default=None,
                     help="MIT scans for the timing part (default: all)")
-    ap.add_argument("--only", choices=("mit", "intel", "timing"), action="append",
+    ap.add_argument("--only", choices=("mit", "intel", "frontend", "timing"), action="append",
                     help="run only these parts (repeatable)")
+    ap.add_argument("--no-kiss", action="store_true",
+                    help="leave KISS-ICP out of the front-end table")
     args = ap.parse_args(argv)
-    parts = set(args.only or ("mit", "intel", "timing"))
+    parts = set(args.only or ("mit", "intel", "frontend", "timing"))
     if not args.data.is_dir():
         print(f"data folder not found: {args.data} (use --data)", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     config = SlamConfig(n_particles=args.particles)
     mit = bench_mit(args.data, args.out, config, 0) if "mit" in parts else None
-    if "intel" in parts:
-        bench_intel(args.data, args.out, config, list(range(args.seeds)))
+    if parts & {"intel", "frontend"}:
+        bench_intel(args.data, args.out, config, list(range(args.seeds)),
+                    report="intel" in parts, frontend="frontend" in parts, kiss=not args.no_kiss)
     if "timing" in parts:
         bench_timing(args.data, config, 0, args.timing_scans,
                      mit if args.particles == 30 else None)
