@@ -91,9 +91,11 @@ class Measured:
         )
 
 
-MAP_KINDS = ("MapUpdate", "MapTiles", "MapDelta", "MapSnapshot", "MapTile")
-"""Names of the map messages of the agent versions the benchmark measures (whole maps before,
-tile deltas after); whatever else is published is state, reports and events."""
+MAP_KINDS = ("MapUpdate", "MapTiles", "MapRequest", "map", "map_full", "map_request")
+"""The map traffic of the agent versions the benchmark measures: whole maps (before issue 13),
+or tile deltas, requests and the replies the queryables send (the in-memory bus's topics);
+whatever else is state, reports and events."""
+HUB_KINDS = {"state": "RobotState", "evader": "EvaderReport", "events": "GameOver"}
 
 
 def play(
@@ -124,13 +126,11 @@ def play(
     c0 = time.process_time()
     result = g.run()
     cpu = time.process_time() - c0
-    return Measured(
-        float(result.sim_time_s),
-        cpu,
-        bool(result.captured),
-        ticks,
-        {r: dict(b.sent_bytes) for r, b in buses.items()},
-    )
+    sent = {r: dict(b.sent_bytes) for r, b in buses.items()}
+    hub = getattr(g.hub, "sent_bytes", None)  # the in-memory bus's own counters count map replies too
+    if hub is not None:
+        sent = {r: {HUB_KINDS.get(k, k): v for k, v in hub.get(r, {}).items()} for r in g.runners}
+    return Measured(float(result.sim_time_s), cpu, bool(result.captured), ticks, sent)
 
 
 def _timed(tick: Any, out: list[float]) -> Any:
