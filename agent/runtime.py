@@ -117,7 +117,6 @@ class AgentRunner:
         self.viz: Visualizer = viz or NullViz()
         self.clock = clock
         self.step_times = StepTimes()
-        self.step_cpu = StepTimes()  # the thread's CPU time per step: what a loaded machine does not inflate
         self.last_outputs: Outputs | None = None
 
     def tick(self, now: float) -> Outputs:
@@ -137,10 +136,9 @@ class AgentRunner:
             peers_lost=tuple(inbox.lost),
             faults=faults,
         )
-        t0, c0 = time.perf_counter(), time.thread_time()
+        t0 = time.perf_counter()
         self.state, out = step(self.state, inputs, now)
         self.step_times.add(time.perf_counter() - t0)
-        self.step_cpu.add(time.thread_time() - c0)
         self.base.command_velocity(*out.command)
         if self.camera is not None:
             self.camera.point(out.camera_pan_rad, 0.0, 0.0)
