@@ -95,13 +95,7 @@ class Inbox:
 
 
 class Bus(Protocol):
-    """Team communication as the runner sees it (Zenoh on robots, in-memory in lock-step).
-
-    ``publish`` sends any message the core produced; a
-    :class:`~agent.protocol.messages.MapRequest` is not broadcast but asked of the target's
-    map queryable, and the answer comes back through ``drain`` like any message. Both buses
-    count the bytes they publish per topic in ``sent_bytes``.
-    """
+    """Team communication as the runner sees it (Zenoh on robots, in-memory in lock-step)."""
 
     def publish(self, msg: Message) -> None: ...
 

@@ -13,12 +13,12 @@ from agent.config import Localization, PursuitPolicy
 from agent.core import mapping
 from agent.core.state import AgentContext, AgentState, Peers
 from agent.estimation import belief as bel
-from agent.estimation import evader, map_tiles
+from agent.estimation import evader, map_merge
 from agent.estimation.belief import Frame
 from agent.estimation.localization import localize, mask_robots
-from agent.estimation.occupancy import GridConfig, LogOddsGrid, integrate_tiles
+from agent.estimation.occupancy import GridConfig, LogOddsGrid, integrate_scan
 from agent.navigation.clearance import surroundings
-from agent.protocol.messages import EvaderReport, GameOver, MapTiles, Message, RobotState
+from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
 from agent.types import DetectionSet, LaserScan, LogLevel, Odometry, Point, RobotId, Role
 
 Log = list[tuple[LogLevel, str]]
@@ -65,15 +65,14 @@ def fold_map(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
     (odometry or ground truth), known robots masked (SLAM's filter maps its own scans)."""
     if state.mapper is None or not scans or state.pose is None:
         return state
-    grid = integrate_tiles(state.mapper, _masked(state, scans[-1]), state.pose, GridConfig())
+    grid = integrate_scan(state.mapper, _masked(state, scans[-1]), state.pose, GridConfig())
     return replace(state, mapper=grid, mapped_scans=state.mapped_scans + 1)
 
 
 def map_sources(state: AgentState) -> tuple[object, ...]:
-    """What the team map is made of now: this robot's scan count, each teammate's map stream
-    and how many of its messages changed a tile."""
+    """What the team map is made of now: this robot's scan count, each teammate's map stamp."""
     own = state.localizer.scans if state.localizer is not None else state.mapped_scans
-    return (own, *((r, lay.epoch_s, lay.version) for r, lay in sorted(state.team_maps.layers.items())))
+    return (own, *((r, m.stamp_s) for r, m in sorted(state.peer_maps.items())))
 
 
 def fold_known(state: AgentState, now: float, busy: bool = False) -> AgentState:
@@ -137,7 +136,7 @@ def fold_messages(
     me = state.ctx.me
     peers, seen = dict(state.peers.states), dict(state.peers.seen_s)
     est, over, lost = state.evader, state.game_over, state.peers.lost
-    maps = state.team_maps
+    maps = state.peer_maps
     frames: list[Frame] = []
     for m in msgs:
         if m.sender == me:
@@ -152,14 +151,14 @@ def fold_messages(
             frames.append(report_frame(m))
             if m.position is not None:
                 est = evader.sighted(est, m.position, m.stamp_s, m.sender, m.covariance)
-        elif isinstance(m, MapTiles):
+        elif isinstance(m, MapUpdate):
             if m.sender.role is me.role and m.sender.role is Role.PURSUER:
-                maps = maps.apply(m)
+                maps = {**maps, m.sender: m}
         elif isinstance(m, GameOver) and over is None:
             over = m
             log.append((LogLevel.INFO, f"game over ({m.reason}) announced by {m.sender}"))
     team = replace(state.peers, states=peers, seen_s=seen, lost=lost)
-    return replace(state, peers=team, team_maps=maps, evader=est, game_over=over), frames
+    return replace(state, peers=team, peer_maps=maps, evader=est, game_over=over), frames
 
 
 def fold_lost(state: AgentState, lost: tuple[RobotId, ...], log: Log) -> AgentState:
@@ -247,33 +246,23 @@ def fresh_peers(peers: Peers, now: float, stale_s: float) -> Peers:
     return replace(peers, fresh=fresh)
 
 
-def share_map(state: AgentState, now: float) -> tuple[AgentState, list[Message]]:
-    """A pursuer's map messages this tick: requests for what it lacks of teammates' maps (the
-    whole map of a pursuer it hears from but holds no map of: it joined late or restarted;
-    the changes after a gap in a stream), and every ``map_period_s`` once its map holds a
-    scan the changed tiles of its own (a tile sent before at most every ``map_tile_s``), or a
-    heartbeat (:mod:`agent.estimation.map_tiles`)."""
-    ctx = state.ctx
-    own = state.own_map
-    if own is None or ctx.me.role is not Role.PURSUER:
-        return state, []
-    share = state.share
-    known = (r for r in state.peers.states if r.role is Role.PURSUER)
-    timing = ctx.team
-    team, asks = map_tiles.gaps(state.team_maps, ctx.me, now, timing.map_repair_s, known, timing.map_join_s)
-    out: list[Message] = list(asks)
+def map_due(state: AgentState, now: float) -> bool:
+    """Pursuers share their map every ``map_period_s`` once it holds a scan."""
     scans = state.localizer.scans if state.localizer is not None else state.mapped_scans
-    if scans > 0 and now - share.checked_s >= ctx.team.map_period_s - 1e-6:  # ticks add up inexactly
-        share, msg = map_tiles.delta(share, own, ctx.me, now, ctx.team.map_idle_s, ctx.team.map_tile_s)
-        if msg is not None:
-            out.append(msg)
-    return replace(state, share=share, team_maps=team), out
+    return (
+        state.own_map is not None
+        and scans > 0
+        and state.ctx.me.role is Role.PURSUER
+        and now - state.map_sent_s >= state.ctx.team.map_period_s
+    )
 
 
 def team_map(state: AgentState) -> LogOddsGrid | None:
     """This robot's map merged with the latest maps its teammates shared (None for a robot
-    that does not map: the evader); only the tiles changed since the last call are summed."""
+    that does not map: the evader)."""
     own = state.own_map
     if own is None:
         return None
-    return state.team_maps.grid(own, GridConfig())
+    grids = [own, *(map_merge.from_update(m) for _, m in sorted(state.peer_maps.items()))]
+    return map_merge.merge(grids, GridConfig())
+

@@ -19,11 +19,10 @@ from agent.estimation import belief as bel
 from agent.estimation.belief import Belief, Frame
 from agent.estimation.evader import EvaderEstimate
 from agent.estimation.localization import SlamLocalizer, start_localizer
-from agent.estimation.map_tiles import Share, TeamMaps
-from agent.estimation.occupancy import GridConfig, TiledGrid, empty_tiles
+from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid
 from agent.maps.grid import OccupancyGrid
 from agent.navigation.move import NavConfig, Navigator, NavState, Surroundings
-from agent.protocol.messages import GameOver, Message, RobotState
+from agent.protocol.messages import GameOver, MapUpdate, Message, RobotState
 from agent.types import (
     CameraFrame,
     DetectionSet,
@@ -47,11 +46,7 @@ class TeamTiming:
     decide_s: float = 1.0  # team decisions while tracking, on multiples of this time
     search_decide_s: float = 2.0  # ... and while searching (the belief moves slowly then)
     velocity_fresh_s: float = 1.0  # the evader velocity estimate is used this long after a detection
-    map_period_s: float = 0.5  # a pursuer shares the changed tiles of its map this often (issue 13: a few Hz)
-    map_tile_s: float = 2.0  # ... a tile sent before at most this often (cells saturate in ~2 s in view)
-    map_idle_s: float = 2.0  # ... and with nothing changed, a heartbeat this often: a lost last delta shows
-    map_repair_s: float = 1.0  # a gap in a teammate's map stream asked for again after this long
-    map_join_s: float = 0.6  # a pursuer heard from without a map stream: its whole map asked for after this
+    map_period_s: float = 2.0  # a pursuer shares its SLAM map this often
     capture_fresh_s: float = 0.5  # capture is judged on a detection or pose at most this old
     waypoint_reached_m: float = 1.0  # the random evader picks a new destination this near its goal
 
@@ -140,9 +135,8 @@ class AgentState:
     goal; ``nav`` the navigation state; ``around`` what the laser said of the way ahead;
     ``scan`` the latest laser scan (the perception stage pairs camera frames with it);
     ``published`` the state this robot last told the team (what its teammates decide from);
-    ``localizer`` the SLAM filter and map (``--localization slam``), ``mapper`` the map made
-    without it (pursuers), ``team_maps`` the teammates' maps as their tile deltas told them
-    (:mod:`agent.estimation.map_tiles`) and ``share`` what this robot told of its own.
+    ``localizer`` the SLAM filter and map (``--localization slam``), ``peer_maps`` the latest
+    map each teammate shared and ``map_sent_s`` when this robot last shared its own.
     """
 
     ctx: AgentContext
@@ -166,10 +160,10 @@ class AgentState:
     camera_pan_rad: float = 0.0
     published: RobotState | None = None
     localizer: SlamLocalizer | None = None
-    team_maps: TeamMaps = field(default_factory=TeamMaps)
-    share: Share = field(default_factory=Share)
+    peer_maps: dict[RobotId, MapUpdate] = field(default_factory=dict)
+    map_sent_s: float = -math.inf
     known: KnownMap | None = None
-    mapper: TiledGrid | None = None
+    mapper: LogOddsGrid | None = None
     mapped_scans: int = 0
 
     @property
@@ -182,7 +176,7 @@ class AgentState:
         return Navigator(self.ctx.me, self.world.planner, self.ctx.config.robot, self.ctx.nav)
 
     @property
-    def own_map(self) -> TiledGrid | None:
+    def own_map(self) -> LogOddsGrid | None:
         """This pursuer's own occupancy map: the SLAM filter's, or the scans at its pose."""
         return self.localizer.grid if self.localizer is not None else self.mapper
 
@@ -201,11 +195,11 @@ def initial_state(ctx: AgentContext) -> AgentState:
     )
 
 
-def empty_start_map(start: Pose2) -> TiledGrid:
+def empty_start_map(start: Pose2) -> LogOddsGrid:
     """An empty map round the start, on the team's lattice (as the SLAM filter's own)."""
     cfg = GridConfig()
     res = cfg.resolution_m
-    return empty_tiles(cfg, Pose2(round(start.x_m / res) * res, round(start.y_m / res) * res, 0.0))
+    return empty_grid(cfg, Pose2(round(start.x_m / res) * res, round(start.y_m / res) * res, 0.0))
 
 
 @dataclass(frozen=True, slots=True)

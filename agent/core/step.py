@@ -18,8 +18,7 @@ One tick, by stage:
    the belief or the evasion policy of ``game.evader_policy``, or stop; driving there is
    :mod:`agent.navigation.move` (Move To Destination, limit cycles, give-way);
 4. **gate** (:func:`agent.navigation.safety.gate`): the command through the safety rules;
-5. **share and show**: the robot's state (and its map's changed tiles, requests for
-   teammates' maps it lacks) for the team, viz items
+5. **share and show**: the robot's state (and SLAM map) for the team, viz items
    (:mod:`agent.core.viz`).
 
 Decentralised: every pursuer folds the same camera frames (its own one tick late, with its
@@ -33,6 +32,7 @@ from dataclasses import replace
 
 from agent.core import decide, fold, perceive, viz
 from agent.core.state import AgentState, Inputs, Outputs
+from agent.estimation import map_merge
 from agent.navigation import move, safety
 from agent.protocol.messages import Message, RobotState
 from agent.types import LogLevel, Phase, Role
@@ -96,8 +96,10 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     own = _own_state(state, now)
     state = replace(state, published=own)
     publish.append(own)
-    state, shared = fold.share_map(state, now)
-    publish.extend(shared)
+    if fold.map_due(state, now):
+        assert state.own_map is not None
+        publish.append(map_merge.to_update(state.own_map, ctx.me, now))
+        state = replace(state, map_sent_s=now)
     return state, Outputs((v, w), tuple(publish), state.camera_pan_rad, viz.items(state, before), tuple(log))
 
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent.estimation.fastslam import init_slam, mean_pose, slam_update
-from agent.estimation.occupancy import GridConfig, TiledGrid, empty_tiles, integrate_tiles
+from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid, integrate_scan
 from agent.estimation.slam_types import SlamConfig, SlamState
 from agent.types import BeamFlag, LaserScan, Odometry, Pose2
 
@@ -32,14 +32,13 @@ from agent.types import BeamFlag, LaserScan, Odometry, Pose2
 class SlamLocalizer:
     """The filter, the grid and where the last processed scan was taken.
 
-    ``grid`` is the occupancy map, tiled copy-on-write (a scan copies the tiles it changes).
     ``odom_at_scan`` is the odometric pose at the last processed scan (None before the first
     odometry), ``pose_at_scan`` the SLAM pose there (team frame); ``odom_log`` the last
     :data:`ODOM_LOG_LEN` odometry readings, to look up the odometry at a scan's timestamp.
     """
 
     slam: SlamState
-    grid: TiledGrid
+    grid: LogOddsGrid
     grid_config: GridConfig
     odom_at_scan: Pose2 | None
     pose_at_scan: Pose2
@@ -60,7 +59,7 @@ def start_localizer(
     gcfg = grid or GridConfig()
     res = gcfg.resolution_m
     centre = Pose2(round(start.x_m / res) * res, round(start.y_m / res) * res, 0.0)
-    return SlamLocalizer(init_slam(config, start), empty_tiles(gcfg, centre), gcfg, None, start)
+    return SlamLocalizer(init_slam(config, start), empty_grid(gcfg, centre), gcfg, None, start)
 
 
 ROBOT_MASK_MARGIN_M = 0.5  # beyond the radius: both robots' pose errors, the shared poses' latency
@@ -132,7 +131,7 @@ def localize(
         rng = np.random.default_rng([*seed, loc.scans])
         slam = slam_update(loc.slam, delta, scans[-1], rng)
         pose = mean_pose(slam)
-        grid = integrate_tiles(loc.grid, scans[-1], pose, loc.grid_config)
+        grid = integrate_scan(loc.grid, scans[-1], pose, loc.grid_config)
         loc = SlamLocalizer(slam, grid, loc.grid_config, at_scan, pose, loc.scans + 1, loc.odom_log)
     if odom is None:
         return loc, loc.pose_at_scan

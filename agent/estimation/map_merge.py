@@ -5,11 +5,6 @@ already in the team frame (DESIGN's known-start-pose mode) and merging is a per-
 log-odds: the robots' scans are independent evidence about each cell. Every mapper's grid
 lies on the same lattice (origins on multiples of the resolution,
 :func:`agent.estimation.localization.start_localizer`), so no cell is resampled.
-
-The agents no longer merge whole maps: they share tile deltas and keep the team map up to date
-tile by tile (:mod:`agent.estimation.map_tiles`), which gives what :func:`merge` gives for the
-same maps; :func:`merge` stays the reference, and :class:`~agent.protocol.messages.MapUpdate`
-the whole-map message (the referee's input).
 """
 
 from __future__ import annotations

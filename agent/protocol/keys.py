@@ -1,25 +1,19 @@
 """Every Zenoh key expression the team uses is built here.
 
-Layout: ``pe/<game>/<role>/<id>/<topic>`` for per-robot streams (``map`` the map's tile
-deltas, ``map/full`` the queryable serving the whole map), ``pe/<game>/events`` for
+Layout: ``pe/<game>/<role>/<id>/<topic>`` for per-robot streams, ``pe/<game>/events`` for
 game-wide events and ``pe/<game>/alive/<role>/<id>`` for liveliness tokens. High-variance
 parts come last, so ``pe/<game>/*/*/state`` selects every robot's state.
 """
 
 from __future__ import annotations
 
-from agent.types import RobotId, Role
+from agent.types import RobotId
 
 ROOT = "pe"
 
 
 def robot_topic(game: str, robot: RobotId, topic: str) -> str:
     return f"{ROOT}/{game}/{robot.role.value}/{robot.number}/{topic}"
-
-
-def role_topic(game: str, role: Role, topic: str) -> str:
-    """``topic`` of every robot of ``role`` (e.g. every pursuer's map queryable)."""
-    return f"{ROOT}/{game}/{role.value}/*/{topic}"
 
 
 def all_robots_topic(game: str, topic: str) -> str:

@@ -20,10 +20,9 @@ from numpy.typing import NDArray
 
 from agent.types import Pose2, RobotId
 
-PROTOCOL_VERSION = 3  # 3: maps as tile deltas (MapTiles) and requests (MapRequest); 2: footprints in metres
+PROTOCOL_VERSION = 2  # 2: EvaderReport footprints in metres (no cell indices), bearing-only sightings
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_MAP_CELLS = 4096 * 4096  # a 200 m square at 5 cm; bounds the decompressed size
-MAX_SEQ = (1 << 53) - 1  # sequence numbers are exact integers in any msgpack reader
 
 
 class MessageError(ValueError):
@@ -120,64 +119,7 @@ class MapUpdate:
 
 MAP_LOGODDS_SCALE = 16.0  # int8 units per log-odds unit: +-127 covers the mapper's +-4 clamp
 
-
-@dataclass(frozen=True, slots=True)
-class MapTiles:
-    """Tiles of a robot's map (:mod:`agent.estimation.map_tiles`): a delta, a repair or the
-    whole map.
-
-    The sender's map is a stream of versions ``seq`` = 1, 2, ... within one ``epoch_s`` (when
-    its mapping started: a restarted robot starts a new stream). The message carries the
-    current value of every tile that changed after version ``base`` up to ``seq``: a periodic
-    delta has ``base = seq - 1``, a reply to a request ``base`` = what was asked for (0: the
-    whole map), a heartbeat (nothing changed) no tiles and ``base = seq``. ``keys`` (n, 2)
-    int32 are the tiles' (tx, ty) on the team lattice (cell (col, row) at (col, row) times
-    ``resolution_m``; tile (tx, ty) holds cols tx * T ... tx * T + T - 1, T =
-    ``tile_cells``), ``tiles`` (n, T, T) int8 their log-odds times :data:`MAP_LOGODDS_SCALE`
-    (rows from the lowest y), ``bounds`` (col0, row0, col1, row1) the map's extent in cells.
-    On the wire the keys are int16 pairs and the tiles one zlib stream.
-    """
-
-    sender: RobotId
-    stamp_s: float
-    epoch_s: float
-    seq: int
-    base: int
-    resolution_m: float
-    tile_cells: int
-    bounds: tuple[int, int, int, int]
-    keys: NDArray[np.int32]
-    tiles: NDArray[np.int8]
-
-    def __eq__(self, other: object) -> bool:
-        return (
-            isinstance(other, MapTiles)
-            and (self.sender, self.stamp_s, self.epoch_s, self.seq, self.base, self.resolution_m,
-                 self.tile_cells, self.bounds)
-            == (other.sender, other.stamp_s, other.epoch_s, other.seq, other.base, other.resolution_m,
-                other.tile_cells, other.bounds)
-            and np.array_equal(self.keys, other.keys)
-            and np.array_equal(self.tiles, other.tiles)
-        )
-
-    __hash__ = None  # type: ignore[assignment]
-
-
-@dataclass(frozen=True, slots=True)
-class MapRequest:
-    """Ask ``target`` (None: every pursuer) for the tiles of its map that changed after
-    version ``since`` of its stream ``epoch_s`` (``since`` 0 or another epoch: the whole map).
-    Sent by a robot that joins or restarts, or that saw a gap in a teammate's sequence; the bus
-    makes it a query to the target's map queryable, whose reply is a :class:`MapTiles`."""
-
-    sender: RobotId
-    stamp_s: float
-    target: RobotId | None
-    since: int = 0
-    epoch_s: float | None = None
-
-
-Message = RobotState | EvaderReport | GameOver | MapUpdate | MapTiles | MapRequest
+Message = RobotState | EvaderReport | GameOver | MapUpdate
 _PHASES = ("search", "pursue", "flee", "hide", "idle", "stopped", "wander")
 _REASONS = ("capture", "timeout", "abort", "explored")
 
@@ -215,28 +157,6 @@ def encode(msg: Message, game: str) -> bytes:
             "cells": zlib.compress(np.ascontiguousarray(msg.logodds, dtype=np.int8).tobytes(), 6),
             "frame": "team",
         }
-    elif isinstance(msg, MapTiles):
-        n = len(msg.keys)
-        body = {
-            "type": "tiles",
-            "epoch": msg.epoch_s,
-            "seq": msg.seq,
-            "base": msg.base,
-            "res": msg.resolution_m,
-            "tile": msg.tile_cells,
-            "bounds": list(msg.bounds),
-            "n": n,
-            "keys": np.ascontiguousarray(msg.keys, dtype="<i2").tobytes(),
-            "cells": zlib.compress(np.ascontiguousarray(msg.tiles, dtype=np.int8).tobytes(), 6) if n else b"",
-            "frame": "team",
-        }
-    elif isinstance(msg, MapRequest):
-        body = {
-            "type": "map_request",
-            "target": str(msg.target) if msg.target is not None else None,
-            "since": msg.since,
-            "epoch": msg.epoch_s,
-        }
     else:
         body = {
             "type": "game_over",
@@ -264,13 +184,6 @@ def _vec(d: dict[str, Any], key: str, n: int, optional: bool = False) -> tuple[f
         if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
             raise MessageError(f"field {key!r} must hold finite numbers, got {x!r}")
     return tuple(float(x) for x in v)
-
-
-def _int(d: dict[str, Any], key: str, lo: int = 0, hi: int = MAX_SEQ) -> int:
-    v = d.get(key)
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise MessageError(f"field {key!r} must be an integer in [{lo}, {hi}], got {v!r}")
-    return v
 
 
 def _robot(text: Any, key: str) -> RobotId:
@@ -335,15 +248,6 @@ def decode(payload: bytes, game: str) -> Message:
         )
     if kind == "map":
         return _decode_map(d, sender, t)
-    if kind == "tiles":
-        return _decode_tiles(d, sender, t)
-    if kind == "map_request":
-        target = d.get("target")
-        epoch = d.get("epoch")
-        return MapRequest(
-            sender, t, _robot(target, "target") if target is not None else None, _int(d, "since"),
-            _num(d, "epoch") if epoch is not None else None,
-        )
     raise MessageError(f"unknown message type {kind!r}")
 
 
@@ -373,59 +277,3 @@ def _decode_map(d: dict[str, Any], sender: RobotId, t: float) -> MapUpdate:
         raise MessageError(f"map cells hold {len(raw)} bytes, expected {w * h}")
     cells = np.frombuffer(raw, dtype=np.int8).reshape(h, w)
     return MapUpdate(sender, t, res, ox, oy, cells)
-
-
-MIN_TILE, MAX_TILE = 4, 256  # tile side (cells): small enough for a delta, large enough to bound the keys
-_CELL_LIMIT = 1 << 15  # keys travel as int16: tiles within +-32767 tiles of the origin
-
-
-def _decode_tiles(d: dict[str, Any], sender: RobotId, t: float) -> MapTiles:
-    res = _num(d, "res")
-    if not 0.005 <= res <= 1.0:
-        raise MessageError(f"map resolution {res} m is out of range")
-    epoch = _num(d, "epoch")
-    seq, base = _int(d, "seq"), _int(d, "base")
-    if base > seq:
-        raise MessageError(f"tiles since version {base} cannot end at version {seq}")
-    tile = _int(d, "tile", MIN_TILE, MAX_TILE)
-    bounds = d.get("bounds")
-    lim = _CELL_LIMIT * tile
-    if (
-        not isinstance(bounds, list)
-        or len(bounds) != 4
-        or not all(isinstance(v, int) and not isinstance(v, bool) and -lim <= v <= lim for v in bounds)
-        or bounds[2] <= bounds[0]
-        or bounds[3] <= bounds[1]
-        or (bounds[2] - bounds[0]) * (bounds[3] - bounds[1]) > MAX_MAP_CELLS
-    ):
-        raise MessageError(
-            f"field 'bounds' must be [col0, row0, col1, row1] within {MAX_MAP_CELLS} cells, got {bounds!r}"
-        )
-    c0, r0, c1, r1 = bounds
-    n = _int(d, "n", 0, MAX_MAP_CELLS // (tile * tile))
-    packed_keys, packed = d.get("keys"), d.get("cells")
-    if not isinstance(packed_keys, bytes) or len(packed_keys) != 4 * n:
-        raise MessageError(f"field 'keys' must hold {n} int16 pairs")
-    if not isinstance(packed, bytes):
-        raise MessageError("field 'cells' must be zlib-compressed bytes")
-    keys = np.frombuffer(packed_keys, dtype="<i2").reshape(n, 2).astype(np.int64)
-    x, y = keys[:, 0] * tile, keys[:, 1] * tile  # each tile must overlap the extent
-    if n and ((x + tile <= c0) | (x >= c1) | (y + tile <= r0) | (y >= r1)).any():
-        raise MessageError("a tile lies outside the map's bounds")
-    if n and len(np.unique(keys[:, 0] * (2 * _CELL_LIMIT) + keys[:, 1])) != n:
-        raise MessageError("a tile is listed twice")
-    size = n * tile * tile
-    if n == 0:
-        if packed:
-            raise MessageError("a message without tiles holds no cells")
-        raw = b""
-    else:
-        try:
-            z = zlib.decompressobj()
-            raw = z.decompress(packed, size + 1)  # bounded: never inflates more than the tiles
-        except zlib.error as e:
-            raise MessageError(f"map cells: {e}") from e
-        if len(raw) != size or not z.eof:
-            raise MessageError(f"map cells hold {len(raw)} bytes, expected {size}")
-    cells = np.frombuffer(raw, dtype=np.int8).reshape(n, tile, tile)
-    return MapTiles(sender, t, epoch, seq, base, res, tile, (c0, r0, c1, r1), keys.astype(np.int32), cells)

@@ -7,14 +7,6 @@ when a token disappears (process died, link lost for longer than the lease) the 
 ``lost`` input. Zenoh callbacks only decode and enqueue into bounded queues; malformed or
 foreign messages are counted and dropped, never raised. Sessions are opened from the command
 line's flags in :mod:`agent.transport.session`.
-
-Maps travel as tile deltas on ``.../map`` (:mod:`agent.estimation.map_tiles`). The bus keeps a
-layer of the stream it published and serves it on its queryable ``.../map/full``: a
-:class:`~agent.protocol.messages.MapRequest` the core publishes becomes a query (to one
-pursuer, or to ``pe/<game>/pursuer/*/map/full`` for all) whose replies, decoded in the
-callback, arrive through :meth:`ZenohBus.drain` like any message. Queries to this robot wait
-in the queryable's channel and are answered in :meth:`ZenohBus.drain`, on the agent's thread
-(no Zenoh call in a callback). ``sent_bytes`` counts the bytes published per topic.
 """
 
 from __future__ import annotations
@@ -27,27 +19,15 @@ from typing import Any
 
 import zenoh
 
-from agent.estimation import map_tiles
-from agent.estimation.map_tiles import Layer
 from agent.ports import Inbox
 from agent.protocol import keys
 from agent.protocol import messages as wire
-from agent.protocol.messages import (
-    EvaderReport,
-    GameOver,
-    MapRequest,
-    MapTiles,
-    MapUpdate,
-    Message,
-    RobotState,
-)
-from agent.types import RobotId, Role
+from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
+from agent.types import RobotId
 
 log = logging.getLogger(__name__)
 
 QUEUE_LEN = 1024
-QUERY_TIMEOUT_S = 2.0  # a map request's replies are awaited this long (the core asks again on a gap)
-MAP_FULL = "map/full"
 
 
 class ZenohBus:
@@ -61,9 +41,6 @@ class ZenohBus:
         self.received = 0
         self.invalid = 0
         self.overflowed = 0
-        self.sent_bytes: dict[str, int] = dict.fromkeys(
-            ("state", "evader", "events", "map", "map_full", "map_request"), 0)
-        self._stream: Layer | None = None  # this robot's map stream as published, for the queryable
         self._pubs = {
             topic: session.declare_publisher(
                 keys.robot_topic(game, me, topic),
@@ -90,8 +67,6 @@ class ZenohBus:
             for t in ("state", "evader", "map")
         ]
         self._subs.append(session.declare_subscriber(keys.events(game), self._on_sample))
-        self._map_key = keys.robot_topic(game, me, MAP_FULL)
-        self._queryable = session.declare_queryable(self._map_key)  # a channel, read in drain()
         self._token = session.liveliness().declare_token(keys.alive(game, me))
         self._alive_sub = session.liveliness().declare_subscriber(
             keys.alive_all(game), self._on_liveliness, history=True
@@ -122,57 +97,18 @@ class ZenohBus:
         if sample.kind == zenoh.SampleKind.DELETE:
             self._enqueue(self._lost, rid)
 
-    def _on_reply(self, reply: zenoh.Reply) -> None:
-        if reply.ok is None:
-            return  # an error reply or a time-out: the core asks again while the gap lasts
-        self._on_sample(reply.ok)
-
     def publish(self, msg: Message) -> None:
         payload = wire.encode(msg, self.game)
         if isinstance(msg, RobotState):
-            self._put("state", self._pubs["state"], payload)
+            self._pubs["state"].put(payload)
         elif isinstance(msg, EvaderReport):
-            self._put("evader", self._pubs["evader"], payload)
-        elif isinstance(msg, MapTiles):
-            self._stream, _ = map_tiles.absorb(self._stream, msg)
-            self._put("map", self._pubs["map"], payload)
-        elif isinstance(msg, MapUpdate):  # a whole map (not sent by agents since issue 13)
-            self._put("map", self._pubs["map"], payload)
-        elif isinstance(msg, MapRequest):
-            target = (keys.robot_topic(self.game, msg.target, MAP_FULL) if msg.target is not None
-                      else keys.role_topic(self.game, Role.PURSUER, MAP_FULL))
-            self.sent_bytes["map_request"] += len(payload)
-            self.session.get(target, self._on_reply, payload=payload, timeout=QUERY_TIMEOUT_S)
+            self._pubs["evader"].put(payload)
+        elif isinstance(msg, MapUpdate):
+            self._pubs["map"].put(payload)
         elif isinstance(msg, GameOver):
-            self._put("events", self._events, payload)
-
-    def _put(self, topic: str, pub: zenoh.Publisher, payload: bytes) -> None:
-        self.sent_bytes[topic] += len(payload)
-        pub.put(payload)
-
-    def _answer_queries(self) -> None:
-        """Answer the map requests waiting in the queryable's channel, from the own stream."""
-        while (query := self._queryable.try_recv()) is not None:
-            try:
-                body = query.payload.to_bytes() if query.payload is not None else b""
-                req = wire.decode(body, self.game)
-                if not isinstance(req, MapRequest):
-                    raise wire.MessageError(f"a map query holds a {type(req).__name__}")
-            except wire.MessageError as e:
-                self.invalid += 1
-                log.debug("dropped map query on %s: %s", query.key_expr, e)
-                query.drop()
-                continue
-            stream = self._stream
-            reply = map_tiles.serve(stream, req, self.me, stream.stamp_s) if stream is not None else None
-            if reply is not None and req.sender != self.me:
-                payload = wire.encode(reply, self.game)
-                self.sent_bytes["map_full"] += len(payload)
-                query.reply(self._map_key, payload)
-            query.drop()
+            self._events.put(payload)
 
     def drain(self) -> Inbox:
-        self._answer_queries()
         with self._lock:
             box = Inbox(list(self._messages), list(self._lost))
             self._messages.clear()
@@ -187,7 +123,6 @@ class ZenohBus:
             self._token.undeclare()
             for s in (*self._subs, self._alive_sub):
                 s.undeclare()
-            self._queryable.undeclare()
         finally:
             self.session.close()
 

@@ -160,7 +160,7 @@ def explore(name: str, seed: int, duration_s: float, slam: SlamConfig = AGENT_SL
         world.command(rid, v, w)
     r = world.robots[rid]
     return ExploreRun(name, seed, track(est, truth), track(odo_est, truth), r.path_length_m,
-                      np.array(cpu), nbytes(loc), loc.grid.dense().logodds.size, r.wall_collisions)
+                      np.array(cpu), nbytes(loc), loc.grid.logodds.size, r.wall_collisions)
 
 
 def _next_path(planner: Any, reach: NDArray[np.int64], rng: np.random.Generator,

@@ -25,12 +25,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.estimation import map_merge, map_tiles
-from agent.estimation.map_tiles import Layer
+from agent.estimation import map_merge
 from agent.estimation.occupancy import GridConfig, LogOddsGrid, to_occupancy_grid
 from agent.maps.grid import OccupancyGrid
 from agent.maps.regions import clearance_m
-from agent.protocol.messages import MapTiles, MapUpdate
+from agent.protocol.messages import MapUpdate
 
 REACH_M = 0.15  # beyond the robot's radius: reaches into corners (needs > (sqrt(2) - 1) radius)
 
@@ -127,38 +126,27 @@ def explored_fraction(truth: FreeArea, team: OccupancyGrid | None) -> float:
 class CoverageScorer:
     """The explored fraction of a game, computed lazily from the maps the pursuers share.
 
-    ``update`` folds each sender's tile deltas into its layer (as a teammate does,
-    :func:`agent.estimation.map_tiles.absorb`; a whole map replaces the sender's map);
-    ``fraction`` merges and scores them only when a map changed since the last score (the
-    merge and the lookup cost a few ms to tens of ms on a building-sized map), otherwise it
-    returns the last score."""
+    ``update`` keeps the latest map of each sender; ``fraction`` merges and scores them only
+    when a map arrived since the last score (the merge and the lookup cost a few ms to tens of
+    ms on a building-sized map), otherwise it returns the last score."""
 
     def __init__(self, truth: FreeArea, config: GridConfig | None = None) -> None:
         self.truth = truth
         self.config = config or GridConfig()
-        self.layers: dict[str, Layer] = {}
         self.latest: dict[str, MapUpdate] = {}
         self.scores = 0  # how many times the team map was merged and scored (for tests)
         self._dirty = False
         self._fraction = 0.0
 
-    def update(self, msg: MapUpdate | MapTiles) -> None:
-        key = str(msg.sender)
-        if isinstance(msg, MapTiles):
-            layer, changed = map_tiles.absorb(self.layers.get(key), msg)
-            self.layers[key] = layer
-            self._dirty = self._dirty or bool(changed)
-            return
-        prev = self.latest.get(key)
+    def update(self, msg: MapUpdate) -> None:
+        prev = self.latest.get(str(msg.sender))
         if prev is None or msg.stamp_s >= prev.stamp_s:
-            self.latest[key] = msg
+            self.latest[str(msg.sender)] = msg
             self._dirty = True
 
     def fraction(self) -> float:
         if self._dirty:
-            grids = [self.layers[k].grid() for k in sorted(self.layers)]
-            whole = [k for k in sorted(self.latest) if k not in self.layers]
-            grids += [map_merge.from_update(self.latest[k]) for k in whole]
+            grids = [map_merge.from_update(self.latest[k]) for k in sorted(self.latest)]
             self._fraction = explored_fraction(self.truth, team_free(grids, self.config))
             self._dirty = False
             self.scores += 1

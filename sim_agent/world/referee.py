@@ -19,7 +19,7 @@ from typing import Any
 
 import agent
 from agent.config import Config
-from agent.protocol.messages import GameOver, MapTiles, MapUpdate, Message, RobotState
+from agent.protocol.messages import GameOver, MapUpdate, Message, RobotState
 from agent.types import RobotId, Role
 from sim_agent.world.coverage import CoverageScorer, free_area
 from sim_agent.world.scenario import exploration_only
@@ -93,7 +93,7 @@ class Referee:
         for m in msgs:
             if isinstance(m, RobotState):
                 self.phases[m.sender] = m.phase
-            elif isinstance(m, MapTiles | MapUpdate):
+            elif isinstance(m, MapUpdate):
                 if m.sender.role is Role.PURSUER:
                     self.coverage.update(m)
             elif isinstance(m, GameOver) and self.over is None:

@@ -146,30 +146,3 @@ def test_maps_at_an_offset_origin_on_the_same_lattice() -> None:
     want = np.count_nonzero(mask[10:40, 20:40]) / truth.cells
     assert got == pytest.approx(want)
     assert 0.1 < got < 0.3
-
-
-def test_tile_deltas_score_as_the_whole_map_does() -> None:
-    """The referee folds the pursuers' tile deltas (what they publish) into the same score a
-    whole map of theirs gives."""
-    from agent.estimation import map_tiles
-    from agent.estimation.map_merge import to_update
-    from agent.estimation.occupancy import empty_tiles, integrate_tiles
-    from agent.types import Pose2
-    from tests.worlds import raycast
-
-    world = room()
-    truth = free_area(world, [START], RADIUS_M)
-    walls = np.array([[0.05, 0.05, 3.95, 0.05], [3.95, 0.05, 3.95, 1.95], [3.95, 1.95, 0.05, 1.95],
-                      [0.05, 1.95, 0.05, 0.05]])
-    cfg = GridConfig()
-    grid = empty_tiles(cfg, Pose2(1.0, 1.0, 0.0), 6.0)
-    share = map_tiles.Share()
-    tiles, whole = CoverageScorer(truth), CoverageScorer(truth)
-    for k, pose in enumerate([(1.0, 1.0, 0.0), (2.0, 1.0, 3.1), (3.0, 1.2, 1.5)]):
-        grid = integrate_tiles(grid, raycast(walls, pose, fov=6.2, beams=721), Pose2(*pose), cfg)
-        share, msg = map_tiles.delta(share, grid, RobotId(Role.PURSUER, 1), float(k), 2.0, 0.0)
-        assert msg is not None and len(msg.keys) > 0
-        tiles.update(msg)
-        whole.update(to_update(grid.dense(), RobotId(Role.PURSUER, 1), float(k)))
-        assert tiles.fraction() == pytest.approx(whole.fraction())
-    assert tiles.fraction() > 0.5

@@ -1,6 +1,5 @@
-"""SLAM maps shared by the team: the map message codec, merging, a lock-step game with every
-robot localising by SLAM, and maps as tile deltas in lock-step (a restarted pursuer catches up,
-the same game gives the same bytes)."""
+"""SLAM maps shared by the team: the map message codec, merging, and a lock-step game with
+every robot localising by SLAM."""
 
 from __future__ import annotations
 
@@ -101,7 +100,7 @@ def test_slam_game_captures_and_the_team_map_covers_both_pursuers() -> None:
     assert r.captured and r.robot_robot_collisions == 0 and r.robot_wall_collisions == 0
     assert worst < 0.25
     p1 = g.runners[P1].state
-    assert set(p1.team_maps.layers) == {P2}
+    assert set(p1.peer_maps) == {P2}
     merged = team_map(p1)
     assert merged is not None
     for rid in (P1, P2):
@@ -112,8 +111,8 @@ def test_slam_game_captures_and_the_team_map_covers_both_pursuers() -> None:
         row = int((s.y_m - merged.origin_y_m) / merged.resolution_m)
         assert merged.logodds[row, col] < 0.0, (rid, t)
     # what pursuer 2 mapped and pursuer 1 never saw is known in pursuer 1's team map
-    own = g.runners[P1].state.localizer.grid.dense()  # type: ignore[union-attr]
-    theirs = p1.team_maps.layers[P2].grid()
+    own = g.runners[P1].state.localizer.grid  # type: ignore[union-attr]
+    theirs = map_merge.from_update(p1.peer_maps[P2])
     rows, cols = np.nonzero(np.abs(theirs.logodds) > 0.3)
     x = theirs.origin_x_m + (cols + 0.5) * theirs.resolution_m
     y = theirs.origin_y_m + (rows + 0.5) * theirs.resolution_m
@@ -161,54 +160,3 @@ def test_maps_travel_between_two_zenoh_buses_on_loopback() -> None:
     finally:
         a.close()
         b.close()
-
-
-def _known(g: LogOddsGrid) -> set[tuple[int, int]]:
-    """Team-lattice cells a planner sees as free or occupied."""
-    c0, r0 = round(g.origin_x_m / g.resolution_m), round(g.origin_y_m / g.resolution_m)
-    rows, cols = np.nonzero((g.logodds < -0.3) | (g.logodds >= 0.5))
-    return set(zip((cols + c0).tolist(), (rows + r0).tolist(), strict=True))
-
-
-def test_a_restarted_pursuer_gets_the_team_map_within_two_seconds_in_lockstep() -> None:
-    """Lock-step, ground-truth poses: after 12 s pursuer 1 restarts (blank state, new bus
-    endpoint); within 2 s of simulated time its team map holds what pursuer 2 had mapped,
-    asked for as soon as it heard of pursuer 2 (a queryable request, not waiting for deltas)."""
-    from agent.core.state import initial_state
-
-    cfg = load_config(None, sim={"seed": 0}, game={"max_time_s": 60.0})
-    g = LockstepGame(cfg, localization="truth")
-    while g.world.time_s < 12.0:
-        g.cycle()
-    theirs = g.runners[P2].state.own_map
-    assert theirs is not None
-    before = _known(theirs.dense())
-    runner = g.runners[P1]
-    runner.bus.close()
-    runner.bus = g.hub.endpoint(P1)
-    runner.state = initial_state(runner.state.ctx)
-    restart_s = g.world.time_s
-    while g.world.time_s < restart_s + 2.0:
-        g.cycle()
-    layer = runner.state.team_maps.layers.get(P2)
-    assert layer is not None and not layer.gap
-    merged = team_map(runner.state)
-    assert merged is not None
-    assert len(before) > 3000 and len(before - _known(merged)) < 0.01 * len(before)
-    assert g.hub.sent_bytes[P2]["map_full"] > 0  # it came as an answer to a request
-
-
-def _short_game_bytes() -> tuple[dict[str, dict[str, int]], bytes]:
-    cfg = load_config(None, sim={"seed": 2}, game={"max_time_s": 5.0})
-    g = LockstepGame(cfg, localization="truth")
-    g.run()
-    merged = team_map(g.runners[P1].state)
-    assert merged is not None
-    return {str(r): dict(c) for r, c in g.hub.sent_bytes.items()}, merged.logodds.tobytes()
-
-
-def test_lockstep_map_sharing_is_deterministic() -> None:
-    """The same seed twice: the same bytes on every topic and the same team map."""
-    a, b = _short_game_bytes(), _short_game_bytes()
-    assert a == b
-    assert a[0][str(P1)]["map"] > 0 and a[0][str(P2)]["map"] > 0
