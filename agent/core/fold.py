@@ -75,18 +75,15 @@ def map_sources(state: AgentState) -> tuple[object, ...]:
     return (own, *((r, m.stamp_s) for r, m in sorted(state.peer_maps.items())))
 
 
-def fold_known(state: AgentState, now: float, busy: bool = False) -> AgentState:
+def fold_known(state: AgentState, now: float) -> AgentState:
     """On a blank map, the planning graph and belief cells rebuilt from the team map (at most
     every ``rebuild_s``, when a map changed): the belief carried over, a search decision's
-    cells remapped, the path re-planned at once. On a ``busy`` tick (one with a laser scan:
-    SLAM's update) a due rebuild waits up to ``busy_defer_s`` for a tick without one, so the
-    two heaviest stages of a tick do not add up."""
+    cells remapped, the path re-planned at once."""
     ctx = state.ctx
     old = state.world
     if not ctx.blank or ctx.me.role is not Role.PURSUER or state.pose is None:
         return state
-    since = now - old.built_s
-    if since < ctx.maps.rebuild_s or (busy and since < ctx.maps.rebuild_s + ctx.maps.busy_defer_s):
+    if now - old.built_s < ctx.maps.rebuild_s:
         return state
     sources = map_sources(state)
     if sources == old.sources:

@@ -47,9 +47,6 @@ class MapConfig:
     """How the agent plans on a map being built."""
 
     rebuild_s: float = 1.0  # the team map is re-planned at most this often (a rebuild is 5-25 ms)
-    # a rebuild due on a tick with a scan waits this long at most for one without (one tick at
-    # 10 Hz with scans at 5 Hz): the tick's cost is the rebuild's or SLAM's, not their sum
-    busy_defer_s: float = 0.15
     # edge cost factor through unknown space: known corridors first, unless much longer
     unknown_cost: float = 1.5
     blank_size_m: float = 20.0  # the unknown square around each pursuer's start before any scan

@@ -48,7 +48,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     state = fold.fold_map(state, inputs.scans)
     state, frames = fold.fold_messages(state, inputs.messages, now, log)
     state = fold.fold_lost(state, inputs.peers_lost, log)
-    state = fold.fold_known(state, now, busy=bool(inputs.scans))
+    state = fold.fold_known(state, now)
     state = fold.fold_scans(state, inputs.scans)
     detections = inputs.detections
     if inputs.frames:

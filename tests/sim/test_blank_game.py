@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 from typing import Any
 
@@ -31,24 +30,6 @@ def test_a_blank_map_game_captures_on_the_map_the_team_builds() -> None:
     for r in pursuers:  # the map they planned on grew past the blank square they started on
         assert r.state.world.blank and r.state.world.built_s > 0.0
         assert r.state.world.grid.name == "team"
-
-
-def test_rebuilds_wait_for_a_tick_without_a_scan() -> None:
-    """A rebuild due on a tick that brings a laser scan (SLAM's update there) moves to the next
-    tick: with scans every other tick no rebuild shares a tick with one, at most once a second."""
-    cfg = load_config(None, game={"max_time_s": 20.0}, sim={"seed": 1})
-    game = LockstepGame(cfg, localization="truth")
-    p1 = next(r for rid, r in game.runners.items() if rid.role is Role.PURSUER)
-    built: list[tuple[float, bool]] = []
-    for _ in range(150):
-        before = p1.state.world.built_s
-        game.cycle()  # the world's step, its sensors (a scan when laser_due), every agent's tick
-        if p1.state.world.built_s != before:
-            built.append((p1.state.world.built_s, game.world.laser_due()))
-    assert len(built) >= 8
-    assert not any(scanned for _, scanned in built)
-    gaps = [b - a for (a, _), (b, _) in itertools.pairwise(built)]
-    assert min(gaps) >= p1.state.ctx.maps.rebuild_s - 1e-6
 
 
 def test_robot_mode_without_a_prior_map_never_loads_a_map(monkeypatch: pytest.MonkeyPatch) -> None:
