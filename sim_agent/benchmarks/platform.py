@@ -107,17 +107,22 @@ def speed(seeds: int, label: str) -> list[Row]:
                 f"p99 {r['tick_p99_ms']:.2f} ms, max {r['tick_max_ms']:.1f} ms",
                 file=sys.stderr,
             )
-    for loc, target in (("truth", 150), ("slam", 50)):
-        mine = [r for r in rows if r["localization"] == loc]
+    _print_speed(rows)
+    return rows
+
+
+def _print_speed(rows: list[Row]) -> None:
+    """Median and range over seeds of the real-time factor and the tick p99, per checkout and
+    pose source (targets: >= 150x with truth, >= 50x with SLAM, p99 <= 10 ms)."""
+    for key in sorted({(str(r["label"]), str(r["localization"])) for r in rows}):
+        mine = [r for r in rows if (r["label"], r["localization"]) == key]
         rtf = [float(r["rtf_cpu"]) for r in mine]
         p99 = [float(r["tick_p99_ms"]) for r in mine]
         print(
-            f"lock-step default game, {loc} ({len(mine)} seeds): real-time factor (CPU) median "
-            f"{statistics.median(rtf):.1f}x [{min(rtf):.1f}, {max(rtf):.1f}] (target >= {target}x); "
-            f"pursuer tick p99 median {statistics.median(p99):.2f} ms [{min(p99):.2f}, {max(p99):.2f}] "
-            f"(target <= 10 ms)"
+            f"speed {key[0]:>8s} {key[1]:5s} ({len(mine)} seeds): real-time factor (CPU) median "
+            f"{statistics.median(rtf):.1f}x [{min(rtf):.1f}, {max(rtf):.1f}]; "
+            f"pursuer tick p99 median {statistics.median(p99):.2f} ms [{min(p99):.2f}, {max(p99):.2f}]"
         )
-    return rows
 
 
 SCALING_TEAMS = (2, 3, 4, 6, 8)
@@ -336,15 +341,7 @@ def merge(dirs: list[Path], out: Path) -> None:
     scale_rows = [
         r for d in dirs if (d / "platform_scaling.csv").exists() for r in _read(d / "platform_scaling.csv")
     ]
-    for key in sorted({(r["label"], r["localization"]) for r in speed_rows}):
-        mine = [r for r in speed_rows if (r["label"], r["localization"]) == key]
-        rtf = [float(r["rtf_cpu"]) for r in mine]
-        p99 = [float(r["tick_p99_ms"]) for r in mine]
-        print(
-            f"speed {key[0]:>8s} {key[1]:5s} ({len(mine)} seeds): {statistics.median(rtf):6.1f}x "
-            f"[{min(rtf):.1f}, {max(rtf):.1f}], "
-            f"tick p99 {statistics.median(p99):.2f} ms [{min(p99):.2f}, {max(p99):.2f}]"
-        )
+    _print_speed(speed_rows)
     _write(out / "platform_speed.csv", speed_rows)
     if scale_rows:
         _print_scaling(scale_rows)

@@ -91,11 +91,9 @@ class Measured:
         )
 
 
-MAP_KINDS = ("MapUpdate", "MapTiles", "MapRequest", "map", "map_full", "map_request")
-"""The map traffic of the agent versions the benchmark measures: whole maps (before issue 13),
-or tile deltas, requests and the replies the queryables send (the in-memory bus's topics);
-whatever else is state, reports and events."""
-HUB_KINDS = {"state": "RobotState", "evader": "EvaderReport", "events": "GameOver"}
+MAP_KINDS = ("MapUpdate",)
+"""The map messages (whole maps); whatever else is state, reports and events. A checkout that
+shares maps otherwise names its map message types here."""
 
 
 def play(
@@ -127,9 +125,6 @@ def play(
     result = g.run()
     cpu = time.process_time() - c0
     sent = {r: dict(b.sent_bytes) for r, b in buses.items()}
-    hub = getattr(g.hub, "sent_bytes", None)  # the in-memory bus's own counters count map replies too
-    if hub is not None:
-        sent = {r: {HUB_KINDS.get(k, k): v for k, v in hub.get(r, {}).items()} for r in g.runners}
     return Measured(float(result.sim_time_s), cpu, bool(result.captured), ticks, sent)
 
 
