@@ -22,6 +22,7 @@ from pathlib import Path
 import agent
 from agent.config import (
     EVADER_POLICIES,
+    MAX_SIM_PEOPLE,
     PURSUIT_POLICIES,
     SIM_DETECTORS,
     SIM_LASERS,
@@ -89,6 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--pursuers", type=int, help="number of pursuers in a simulated game (default 2)")
     g.add_argument("--seed", type=int, help="seed of the simulated world (default 0)")
+    g.add_argument(
+        "--people",
+        type=int,
+        metavar="N",
+        help=f"--sim: N seeded people (0..{MAX_SIM_PEOPLE}, default 0) walking between random points "
+        "of the building with pauses; the lasers see them, they hide the evader from the cameras, "
+        "block robots, and the result counts the robot-person contacts",
+    )
     g.add_argument("--max-time", type=float, help="time limit in simulated seconds (default 300)")
     g.add_argument("--game", help="game id: the Zenoh key prefix pe/<game>/... (default: per launch)")
     g.add_argument("--speed", type=float, help="simulated seconds per wall second (default 1)")
@@ -191,7 +200,13 @@ def _config_from_args(args: argparse.Namespace) -> Config:
         "policy": args.policy,
         "evader_policy": args.evader_policy,
     }
-    sim = {"seed": args.seed, "pursuers": args.pursuers, "speed": args.speed, "detector": args.detector}
+    sim = {
+        "seed": args.seed,
+        "pursuers": args.pursuers,
+        "speed": args.speed,
+        "detector": args.detector,
+        "people": args.people,
+    }
     if args.sim:
         if args.base not in (None, "sim", "p2os"):
             raise ConfigError("with --sim, --base is 'sim' or 'p2os' (a port URL is for robot mode)")
@@ -226,6 +241,10 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error("give --sim for a simulated game, or --role and --id to run one robot's agent")
     if args.pursuers is not None and args.pursuers < 1:
         p.error("--pursuers must be at least 1")
+    if args.people is not None and not args.sim:
+        p.error("--people is for a simulated game (--sim)")
+    if args.people is not None and not 0 <= args.people <= MAX_SIM_PEOPLE:
+        p.error(f"--people must be in 0..{MAX_SIM_PEOPLE} (walkers in the simulated world): {args.people}")
     if args.max_time is not None and args.max_time <= 0:
         p.error("--max-time must be positive")
 

@@ -63,6 +63,7 @@ LMS_VARIANTS = ((180, 1.0), (180, 0.5), (100, 1.0), (100, 0.5), (100, 0.25))  # 
 LMS_UNITS = ("mm", "cm", "dm")  # mm: 8.191 m maximum range (13-bit values), cm: 81.91 m
 LASER_MOBILESIM = "mobilesim"  # laser.port / --laser: MobileSim's laser over the P2OS link
 PTZ_MODELS = ("evi-d30", "evi-d70", "vc-c4")  # Sony EVI-D30/D31, EVI-D70 (VISCA), Canon VC-C4
+MAX_SIM_PEOPLE = 50  # sim.people: more would fill the built-in buildings
 PTZ_AUX_PORTS = {"aux": 1, "aux1": 1, "aux2": 2}  # camera.control on the robot's AUX port (P2OS)
 
 
@@ -139,6 +140,7 @@ class SimConfig:
     laser: str = "sim"
     detector: str = "oracle"
     distractors: int = 4
+    people: int = 0  # walkers in the world (sim_agent.world.people): laser and camera clutter, occluders
 
 
 @dataclass(frozen=True, slots=True)
@@ -337,6 +339,10 @@ def validate(cfg: Config) -> Config:
         (s.pursuers >= 1, "sim.pursuers must be at least 1"),
         (s.laser_beams >= 2, "sim.laser_beams must be at least 2"),
         (s.speed > 0, "sim.speed must be positive"),
+        (
+            0 <= s.people <= MAX_SIM_PEOPLE,
+            f"sim.people = {s.people}: the number of walkers must be in 0..{MAX_SIM_PEOPLE}",
+        ),
         (s.base in SIM_BASES, f"sim.base must be one of {', '.join(SIM_BASES)}"),
         (s.laser in SIM_LASERS, f"sim.laser must be one of {', '.join(SIM_LASERS)}"),
         (s.detector in SIM_DETECTORS, f"sim.detector must be one of {', '.join(SIM_DETECTORS)}"),

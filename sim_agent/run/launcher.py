@@ -276,6 +276,8 @@ def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str
         config.sim.laser,
         "--detector",
         config.sim.detector,
+        "--people",
+        str(config.sim.people),
         "--no-multicast-scouting",
     ]
     if config.game.prior_map is not None:

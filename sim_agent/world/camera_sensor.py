@@ -2,7 +2,8 @@
 
 Every pursuer gets a :class:`~sim_agent.world.camera.SimCamera`: it renders the world from the
 robot's camera (the evader carries the paper's yellow marker; posters of similar colours hang
-near walls as distractors). The world hands the frames to the robots' simulated camera
+near walls as distractors; walking people are person-height cylinders in clothes colours,
+some close to the marker's hue). The world hands the frames to the robots' simulated camera
 drivers; the agent's perception stage runs the real marker detector on them with its own
 laser scan, exactly as on a robot.
 """
@@ -13,14 +14,25 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agent.types import CameraFrame, RobotId, Role
+from agent.types import CameraFrame, Pose2, RobotId, Role
 from sim_agent.world.camera import SimCamera, SimCameraConfig, WorldView
 from sim_agent.world.camera_render import Distractor, MarkerPanel, RenderedRobot
+from sim_agent.world.people import LEGS_M, Person
 
 if TYPE_CHECKING:
     from sim_agent.world.simulator import World
 
 POSTER_COLOURS = ((0, 170, 250), (0, 200, 235), (30, 140, 255))  # BGR: orange to yellow
+
+
+def rendered_person(q: Person) -> list[RenderedRobot]:
+    """A person as the camera draws them: a shirt-coloured cylinder of their height with
+    trouser-coloured legs painted over its lower part (same place, so painted right after)."""
+    at = Pose2(q.x_m, q.y_m, 0.0)
+    return [
+        RenderedRobot(at, q.radius_m, q.height_m, q.shirt_bgr),
+        RenderedRobot(at, q.radius_m, LEGS_M, q.trousers_bgr),
+    ]
 
 
 def place_distractors(
@@ -76,6 +88,8 @@ class RenderedCameras:
             for o in w.robots.values()
             if o.rid != rid
         ]
+        for q in w.people:
+            others += rendered_person(q)
         return WorldView(w.time_s, w.grid, me.pose, others, self.distractors)
 
     def frame(self, rid: RobotId, pan_rad: float) -> CameraFrame | None:

@@ -8,6 +8,9 @@ covers ``game.explore_target`` of the building (reason ``explored``).
 
 It also scores the team's map against the world's true map (:mod:`sim_agent.world.coverage`):
 the explored fraction at the end and when sim time first reaches each of :data:`MARKS_S`.
+
+With people in the world (``sim.people``) it counts the robot-person contacts: every one, and
+the ones the robot is to blame for (it was moving toward the person), which are listed.
 """
 
 from __future__ import annotations
@@ -57,6 +60,14 @@ class GameResult:
     """The same when sim time first reached 30, 60, 120, 300 s (keys "30"...; None: not reached)."""
     explore_time_s: float | None = None
     """Exploration-only game: sim time the explored fraction reached the target (None: never)."""
+    people: int = 0
+    """Walkers in the world (``sim.people``)."""
+    robot_person_contacts: int = 0
+    """Robot-person contacts the robot is to blame for (it moved toward the person), once per touch."""
+    robot_person_contacts_all: int = 0
+    """Every robot-person contact, whoever walked into whom (not in the robot collision counts)."""
+    robot_person_blamed: list[dict[str, Any]] = field(default_factory=list)
+    """The blamed contacts: {"t_s", "robot", "person"} (person id)."""
     version: str = agent.__version__
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -151,4 +162,8 @@ class Referee:
             explored_fraction=round(self.coverage.fraction(), 4),
             explored_fraction_at=dict(self.fraction_at),
             explore_time_s=self.explore_time_s,
+            people=len(w.people),
+            robot_person_contacts=len(w.crowd.blamed),
+            robot_person_contacts_all=w.crowd.contacts_all,
+            robot_person_blamed=[{"t_s": t, "robot": str(r), "person": p} for t, r, p in w.crowd.blamed],
         )

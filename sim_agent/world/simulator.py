@@ -11,9 +11,13 @@
 * Laser: SICK LMS-like, ``laser_beams`` beams over ``laser_fov_rad``, ray cast on the grid and
   against the other robots' discs, Gaussian range noise.
 * Camera: an evader detector with a field of view around the commanded pan, limited range and
-  line-of-sight occlusion by walls; it reports bearing and range with noise.
+  line-of-sight occlusion by walls and people; it reports bearing and range with noise.
+* People (``sim.people``, :mod:`sim_agent.world.people`): walkers the laser sees as discs and
+  the rendered camera draws; a robot is blocked by a person as by a robot, a person never
+  pushes a robot, and robot-person contacts are counted apart from the robots' collisions.
 
-All randomness comes from one seeded ``numpy.random.Generator``.
+All randomness comes from one seeded ``numpy.random.Generator``; the people have their own
+(``default_rng([seed, 11])``), so a world without people draws exactly what it did before.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from agent.types import (
     wrap_angle,
 )
 from sim_agent.world.camera_sensor import RenderedCameras
+from sim_agent.world.people import Crowd, Person, RobotDisc
 
 DT_S = 0.1
 _RELEASE_M = 0.1  # a contact ends once the robots (or robot and wall) are this far apart again
@@ -107,6 +112,8 @@ class World:
         self.contacts: list[tuple[float, RobotId, RobotId]] = []
         """(sim time s, robot, other) of every new robot-robot contact, for diagnosis."""
         self.scan_cache: dict[RobotId, LaserScan] = {}
+        starts = [(r.pose.x_m, r.pose.y_m) for r in self.robots.values()]
+        self.crowd = Crowd(sim.people, grid, self._clear, starts, sim.seed)
         self.cameras: RenderedCameras | None = None
         if sim.detector == "camera":
             self.cameras = RenderedCameras(self, sim.seed, sim.camera_period_s, sim.distractors)
@@ -158,8 +165,15 @@ class World:
                     if min(d_new, d_old) < r.radius_m + o.radius_m:
                         hit, other = "robot", oid
                         break
+            if not hit and self.crowd.people:
+                person = self.crowd.overlapping(new.x_m, new.y_m, r.radius_m)
+                if person >= 0:  # blocked as by a robot; counted apart (r.touching is for walls/robots)
+                    hit = "person"
+                    vx, vy = (new.x_m - r.pose.x_m) / DT_S, (new.y_m - r.pose.y_m) / DT_S
+                    disc = RobotDisc(rid, r.pose.x_m, r.pose.y_m, r.radius_m, vx, vy)
+                    self.crowd.touch(self.time_s, disc, person)
             if hit:
-                if r.touching != hit:
+                if hit != "person" and r.touching != hit:
                     if hit == "wall":
                         r.wall_collisions += 1
                     else:
@@ -169,7 +183,9 @@ class World:
                             self._touching_pairs.add(pair)
                             self.robot_robot_collisions += 1
                             self.contacts.append((round(self.time_s, 2), rid, other))
-                r.touching, r.stalled = hit, True
+                r.stalled = True
+                if hit != "person":
+                    r.touching = hit
                 new = Pose2(r.pose.x_m, r.pose.y_m, wrap_angle(r.pose.theta_rad + r.w_radps * DT_S))
                 if not self._pose_free(r, new):
                     new = r.pose
@@ -189,9 +205,26 @@ class World:
             if self.robots[a].pose.distance_to(self.robots[b].pose)
             < self.robots[a].radius_m + self.robots[b].radius_m + _RELEASE_M
         }
+        if self.crowd.people:
+            self.crowd.step(self.time_s, self._robot_discs(), DT_S)
         self.time_s = round(self.time_s + DT_S, 9)
         self.steps += 1
         self.min_pursuer_separation_m = min(self.min_pursuer_separation_m, self._pursuer_separation())
+
+    @property
+    def people(self) -> list[Person]:
+        """Ground truth of the people now (positions, velocities, radii, ids), for benchmarks."""
+        return self.crowd.people
+
+    def _robot_discs(self) -> list[RobotDisc]:
+        """Every robot as the people see it, with its velocity now (m/s)."""
+        return [
+            RobotDisc(
+                rid, r.pose.x_m, r.pose.y_m, r.radius_m,
+                r.v_mps * math.cos(r.pose.theta_rad), r.v_mps * math.sin(r.pose.theta_rad),
+            )
+            for rid, r in self.robots.items()
+        ]
 
     def _clearance_at(self, pose: Pose2) -> float:
         row, col = self.grid.to_cell(pose.x_m, pose.y_m)
@@ -274,7 +307,7 @@ class World:
         (so no wall can be stepped over), then a fine march at a quarter cell on the true
         occupancy over the coarse steps that end in the first few dilated samples (a beam can
         run inside the dilated band of a wall it grazes), all beams at once. Several times fewer
-        lookups than a fine march, the same answer to a few millimetres. Robots: discs.
+        lookups than a fine march, the same answer to a few millimetres. Robots and people: discs.
         """
         res = self.grid.resolution_m
         c, s = np.cos(angles), np.sin(angles)
@@ -312,7 +345,7 @@ class World:
             r2 = o.radius_m * o.radius_m
             d = along - np.sqrt(np.maximum(r2 - perp2, 0.0))
             ranges = np.where((along > 0) & (perp2 < r2) & (d > 0) & (d < ranges), d, ranges)
-        return ranges
+        return self.crowd.ray_ranges(x, y, c, s, ranges)
 
     def _lookup(
         self,
@@ -358,8 +391,8 @@ class World:
         """What robot ``rid``'s camera gives this frame (None: no frame).
 
         ``detector = oracle``: the evader detections of a field-of-view, range and
-        line-of-sight model with Gaussian bearing/range noise; ``camera``: a rendered image, for
-        the agent's own marker detector.
+        line-of-sight model (walls and people block it) with Gaussian bearing/range noise;
+        ``camera``: a rendered image, for the agent's own marker detector.
         """
         s = self.sim
         r = self.robots[rid]
@@ -375,6 +408,8 @@ class World:
             if d > s.camera_range_m or abs(wrap_angle(bearing - r.camera_pan_rad)) > s.camera_fov_rad / 2:
                 continue
             if not self.line_of_sight((r.pose.x_m, r.pose.y_m), (o.pose.x_m, o.pose.y_m)):
+                continue
+            if self.crowd.blocks_segment((r.pose.x_m, r.pose.y_m), (o.pose.x_m, o.pose.y_m)):
                 continue
             nb, nr = self.rng.standard_normal(2)
             found.append(

@@ -1,5 +1,6 @@
-"""What the simulated world shows in Rerun: true poses, headings, trajectories, laser scans
-and collision counts (entity paths under ``world/truth``)."""
+"""What the simulated world shows in Rerun: true poses, headings, trajectories, laser scans,
+the walking people (in their shirt colours) and collision counts (entity paths under
+``world/truth``)."""
 
 from __future__ import annotations
 
@@ -47,6 +48,17 @@ class WorldViz:
                 colors=[COLORS[r.rid.role] for r in robots],
             ),
         )
+        if world.people:
+            people = world.people
+            rec.log(
+                "world/truth/people",
+                rr.Points2D(
+                    [(q.x_m, q.y_m) for q in people],
+                    radii=[q.radius_m for q in people],
+                    colors=[q.shirt_bgr[::-1] for q in people],
+                    labels=[f"person{q.pid}" for q in people],
+                ),
+            )
         if world.steps % TRAIL_EVERY_STEPS == 0:
             for r in robots:
                 trail = self.trails.setdefault(r.rid, [])
@@ -57,6 +69,8 @@ class WorldViz:
                 )
             rec.log("health/robot_robot_collisions", rr.Scalars(world.robot_robot_collisions))
             rec.log("health/wall_collisions", rr.Scalars(sum(r.wall_collisions for r in robots)))
+            if world.people:
+                rec.log("health/robot_person_contacts", rr.Scalars(len(world.crowd.blamed)))
         if world.steps % SCAN_EVERY_STEPS == 0:
             for r in robots:
                 scan = world.scan_cache.get(r.rid)
