@@ -55,6 +55,7 @@ EVADER_POLICIES = tuple(p.value for p in EvaderPolicy)
 LOCALIZATIONS = tuple(loc.value for loc in Localization)
 SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on an emulated robot
 SIM_LASERS = ("sim", "mobilesim", "sick")  # simulated, MobileSim's laser over P2OS, emulated SICK LMS
+EVADER_SENSING = ("laser", "team")  # the evader's own laser tracks, or the pursuers' shared states
 SIM_DETECTORS = ("oracle", "camera")  # the world's detector model, or rendered images + marker detection
 # What the drivers accept (agent.drivers.sick_lms / ptz_camera; tests/drivers/test_robot_config.py checks
 # they agree, so loading a config never imports pyserial or OpenCV).
@@ -114,6 +115,13 @@ class GameConfig:
     min_detection_confidence: float = 0.5
     policy: str = "improved-global-max"
     evader_policy: str = "limit-cycle"
+    # the evader estimate: the JPDAF tracker over laser moving objects and marker sightings
+    # (agent.estimation.tracking); false: the latest sighting with finite-difference velocity
+    tracking: bool = True
+    # how the evader knows where pursuers are: "laser" (its own laser through the tracker, as a
+    # real evader) or "team" (the pursuers' shared states: omniscient; the smart evader's
+    # worst case always uses them)
+    evader_sensing: str = "laser"
 
 
 @dataclass(frozen=True, slots=True)
@@ -335,6 +343,10 @@ def validate(cfg: Config) -> Config:
         (
             g.evader_policy in EVADER_POLICIES,
             f"game.evader_policy must be one of {', '.join(EVADER_POLICIES)}",
+        ),
+        (
+            g.evader_sensing in EVADER_SENSING,
+            f"game.evader_sensing must be one of {', '.join(EVADER_SENSING)}",
         ),
         (s.pursuers >= 1, "sim.pursuers must be at least 1"),
         (s.laser_beams >= 2, "sim.laser_beams must be at least 2"),

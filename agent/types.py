@@ -37,6 +37,7 @@ class Role(StrEnum):
     PURSUER = "pursuer"
     EVADER = "evader"
     WORLD = "world"  # the simulator's referee (announces time-outs); never a robot
+    OBJECT = "object"  # a moving body this robot's laser tracks (number: track id); never on the bus
 
 
 class Phase(StrEnum):

@@ -14,6 +14,7 @@ import numpy as np
 
 from agent.config import EvaderPolicy, PursuitPolicy
 from agent.coordination import evasion, policies, pursuit
+from agent.core import track
 from agent.core.fold import uses_cycles
 from agent.core.state import AgentState
 from agent.estimation import belief as bel
@@ -73,11 +74,13 @@ def _mover(p: RobotState) -> Mover:
 
 
 def _known_robots(state: AgentState) -> list[Point]:
-    """Where robots are known to be: unmapped returns there are robots, not obstacles."""
-    near = [(q.pose.x_m, q.pose.y_m) for q in state.peers.states.values()]
+    """Where robots (and tracked bodies) are known to be: unmapped returns there are movers,
+    not obstacles."""
+    told = () if track.laser_sensing(state) else state.peers.states.values()
+    near = [(q.pose.x_m, q.pose.y_m) for q in told]
     if state.decision is not None and state.decision.evader is not None:
         near.append(state.decision.evader)
-    return near
+    return near + track.bodies(state)
 
 
 def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
@@ -121,6 +124,7 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
     n = state.navigator
     if uses_cycles(ctx):
         movers = [_mover(p) for p in state.peers.fresh if p.sender.role is Role.PURSUER]
+        movers += track.movers(state)  # people (and robots the team did not tell of) go round too
         radius = 2.0 * ctx.config.robot.radius_m + ctx.nav.cycle_margin_m
         nav, cmd = move.navigate(
             state.nav, n, pose, state.around, goal, now, speed, replan_s, movers, radius,
@@ -136,8 +140,9 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
 
 
 def evader(state: AgentState, now: float) -> tuple[AgentState, Command]:
-    """The evasion policy (``game.evader_policy``): stay, wander, or hide and flee from the
-    pursuers' shared poses on limit cycles round them."""
+    """The evasion policy (``game.evader_policy``): stay, wander, or hide and flee on limit
+    cycles round the bodies its own laser tracks (``game.evader_sensing = "laser"``) or the
+    pursuers' shared poses (``"team"``, and always for the smart evader's worst case)."""
     ctx, pose = state.ctx, state.pose
     assert pose is not None
     g = ctx.config.game
@@ -153,8 +158,12 @@ def evader(state: AgentState, now: float) -> tuple[AgentState, Command]:
             goal = evasion.random_target(state.world.cells, rng)
         nav, cmd = move.go(state.nav, n, pose, state.around, goal, now, 0.6 * g.evader_speed_mps, 5.0, ())
         return replace(state, phase=Phase.WANDER, nav=nav), cmd
-    pursuers = [p for p in state.peers.fresh if p.sender.role is Role.PURSUER]
-    hunters = [(p.pose.x_m, p.pose.y_m) for p in pursuers]
+    if track.laser_sensing(state) and policy != EvaderPolicy.SMART:
+        # what its own laser tracks: any body may be a pursuer
+        movers = track.movers(state)
+    else:  # the pursuers' shared states (the smart evader's worst case: omniscient)
+        movers = [_mover(p) for p in state.peers.fresh if p.sender.role is Role.PURSUER]
+    hunters = [m.position for m in movers]
     near = min((math.dist(here, h) for h in hunters), default=math.inf)
     ratio = g.evader_speed_mps / g.pursuer_speed_mps
     speed = g.evader_speed_mps
@@ -172,7 +181,7 @@ def evader(state: AgentState, now: float) -> tuple[AgentState, Command]:
         goal_s = now
     radius = g.capture_radius_m + ctx.nav.evader_cycle_margin_m
     nav, cmd = move.navigate(
-        state.nav, n, pose, state.around, goal, now, speed, 3.0, [_mover(p) for p in pursuers], radius,
+        state.nav, n, pose, state.around, goal, now, speed, 3.0, movers, radius,
         yield_always=True, known=_known_robots(state),
     )
     return replace(state, phase=phase, goal_s=goal_s, nav=nav), cmd

@@ -10,7 +10,7 @@ import math
 from dataclasses import replace
 
 from agent.config import Localization, PursuitPolicy
-from agent.core import mapping
+from agent.core import mapping, track
 from agent.core.state import AgentContext, AgentState, Peers
 from agent.estimation import belief as bel
 from agent.estimation import evader, map_merge
@@ -51,13 +51,20 @@ def fold_pose(state: AgentState, odom: tuple[Odometry, ...], scans: tuple[LaserS
 
 def _masked(state: AgentState, scan: LaserScan) -> LaserScan:
     """``scan`` with the returns of the robots this one knows of flagged (not the building):
-    pursuers know their teammates and where they last saw the evader; the evader knows the
-    pursuers (it plays against their shared poses)."""
+    pursuers know their teammates and where they last saw the evader; the evader the
+    pursuers' shared poses when it plays against them (``evader_sensing = "team"``); both the
+    bodies they track walking."""
     assert state.pose is not None
-    others = [(p.pose.x_m, p.pose.y_m) for r, p in state.peers.states.items() if r.role is Role.PURSUER]
+    ctx = state.ctx
+    others: list[Point] = []
+    if ctx.me.role is Role.PURSUER or not track.laser_sensing(state):
+        others = [(p.pose.x_m, p.pose.y_m) for r, p in state.peers.states.items() if r.role is Role.PURSUER]
     if state.evader.position is not None:
         others.append(state.evader.position)
-    return mask_robots(scan, state.pose, others, state.ctx.config.robot.radius_m)
+    # bodies the tracker sees walking are not building (one standing still becomes part of it)
+    others.extend(t.position for t in state.tracks.confirmed if t.speed_mps >= ctx.moving_mask_mps)
+    return mask_robots(scan, state.pose, others, ctx.config.robot.radius_m)
+
 
 
 def fold_map(state: AgentState, scans: tuple[LaserScan, ...]) -> AgentState:
@@ -146,8 +153,11 @@ def fold_messages(
                 log.append((LogLevel.INFO, f"peer {m.sender} is back"))
         elif isinstance(m, EvaderReport):
             frames.append(report_frame(m))
-            if m.position is not None:
+            if m.position is not None and m.velocity_mps is not None:
+                est = evader.tracked(est, m.position, m.stamp_s, m.sender, m.covariance, m.velocity_mps)
+            elif m.position is not None:  # a sighting: the track by finite differences
                 est = evader.sighted(est, m.position, m.stamp_s, m.sender, m.covariance)
+                est = evader.track(est, [(m.stamp_s, m.position)])
         elif isinstance(m, MapUpdate):
             if m.sender.role is me.role and m.sender.role is Role.PURSUER:
                 maps = {**maps, m.sender: m}
@@ -193,14 +203,21 @@ def fold_detections(
     est = state.evader
     pose = state.pose
     min_conf = ctx.config.game.min_detection_confidence
+    tracking = ctx.config.game.tracking
     for ds in sets:
         sure = [d for d in ds.detections if d.confidence >= min_conf]
         best = max(sure, key=lambda d: d.confidence, default=None)
         pos: Point | None = None
         cov: tuple[float, float, float, float] | None = None
+        vel: Point | None = None
         bearing: float | None = None
         sigma_b = 0.0
-        if best is not None and best.range_m is not None:
+        t = track.fresh_evader(state, ds.stamp_s) if tracking else None
+        if t is not None:  # the tracker's evader: its mean and covariance, whatever this frame saw
+            pos, cov, vel = t.position, t.position_covariance, t.velocity
+        elif tracking and best is not None:  # a marker the tracker has not confirmed: a bearing
+            bearing, sigma_b = pose.theta_rad + best.bearing_rad, best.sigma_bearing_rad
+        elif best is not None and best.range_m is not None:
             bearing = pose.theta_rad + best.bearing_rad
             c, s = math.cos(bearing), math.sin(bearing)
             pos = (pose.x_m + best.range_m * c, pose.y_m + best.range_m * s)
@@ -215,7 +232,7 @@ def fold_detections(
         reports.append(
             EvaderReport(
                 ctx.me, ds.stamp_s, pose, pos, cov, ds.camera_pan_rad, ds.fov_rad, ds.max_range_m,
-                bearing, sigma_b,
+                bearing, sigma_b, vel,
             )
         )
     return replace(state, evader=est), reports
@@ -228,11 +245,11 @@ def fold_belief(state: AgentState, frames: list[Frame], reports: list[EvaderRepo
         return state
     folded = [*state.pending, *frames]
     belief = bel.fold(state.world.cells, state.belief, folded)
-    seen = [(f.stamp_s, f.position) for f in bel.in_order(folded) if f.position is not None]
-    return replace(
-        state, belief=belief, evader=evader.track(state.evader, seen),
-        pending=tuple(report_frame(r) for r in reports),
-    )
+    est = state.evader
+    if not state.ctx.config.game.tracking:  # the tracker's velocity, else finite differences
+        seen = [(f.stamp_s, f.position) for f in bel.in_order(folded) if f.position is not None]
+        est = evader.track(est, seen)
+    return replace(state, belief=belief, evader=est, pending=tuple(report_frame(r) for r in reports))
 
 
 def fresh_peers(peers: Peers, now: float, stale_s: float) -> Peers:

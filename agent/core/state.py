@@ -20,6 +20,8 @@ from agent.estimation.belief import Belief, Frame
 from agent.estimation.evader import EvaderEstimate
 from agent.estimation.localization import SlamLocalizer, start_localizer
 from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid
+from agent.estimation.tracking.moving import DEFAULT_MOVING, MovingConfig
+from agent.estimation.tracking.tracks import TrackerConfig, Tracks
 from agent.maps.grid import OccupancyGrid
 from agent.navigation.move import NavConfig, Navigator, NavState, Surroundings
 from agent.protocol.messages import GameOver, MapUpdate, Message, RobotState
@@ -81,6 +83,10 @@ class AgentContext:
     perception: Perception = field(default_factory=MarkerPerception)
     maps: MapConfig = field(default_factory=MapConfig)
     seeds: tuple[Point, ...] = ()
+    tracking: TrackerConfig = field(default_factory=TrackerConfig)
+    moving: MovingConfig = DEFAULT_MOVING
+    tracking_fresh_s: float = 0.45  # a report carries the evader track detected this recently (2 scans)
+    moving_mask_mps: float = 0.15  # a tracked body this fast is kept out of the map (walking, not furniture)
 
     @property
     def blank(self) -> bool:
@@ -136,7 +142,9 @@ class AgentState:
     ``scan`` the latest laser scan (the perception stage pairs camera frames with it);
     ``published`` the state this robot last told the team (what its teammates decide from);
     ``localizer`` the SLAM filter and map (``--localization slam``), ``peer_maps`` the latest
-    map each teammate shared and ``map_sent_s`` when this robot last shared its own.
+    map each teammate shared and ``map_sent_s`` when this robot last shared its own;
+    ``tracks`` the JPDAF tracks of the moving bodies this robot's sensors see (the evader's
+    among them, once the marker confirms it).
     """
 
     ctx: AgentContext
@@ -165,6 +173,7 @@ class AgentState:
     known: KnownMap | None = None
     mapper: LogOddsGrid | None = None
     mapped_scans: int = 0
+    tracks: Tracks = field(default_factory=Tracks)
 
     @property
     def world(self) -> KnownMap:

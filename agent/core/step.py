@@ -13,7 +13,9 @@ One tick, by stage:
    the returns of known robots masked, else odometry or ground truth), the own map (SLAM's,
    or the scans at that pose), peers and their shared maps, on a blank map the planning graph
    and belief cells rebuilt from the team map (:mod:`agent.core.mapping`), the way ahead,
-   detections into reports and the evader belief, the game's end;
+   the JPDAF tracks of moving bodies (laser clusters and marker sightings,
+   :mod:`agent.core.track`) and the evader estimate from the evader's track, detections into
+   reports and the evader belief, the game's end;
 3. **decide** (:mod:`agent.core.decide`): capture, the pursuit policy of ``game.policy`` on
    the belief or the evasion policy of ``game.evader_policy``, or stop; driving there is
    :mod:`agent.navigation.move` (Move To Destination, limit cycles, give-way);
@@ -30,7 +32,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from agent.core import decide, fold, perceive, viz
+from agent.core import decide, fold, perceive, track, viz
 from agent.core.state import AgentState, Inputs, Outputs
 from agent.estimation import map_merge
 from agent.navigation import move, safety
@@ -44,6 +46,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     ctx = state.ctx
     log: fold.Log = []
     publish: list[Message] = []
+    before_map = state.own_map  # the map as it was before this tick's scan: it explains static returns
     state = fold.fold_pose(state, inputs.odometry, inputs.scans)
     state = fold.fold_map(state, inputs.scans)
     state, frames = fold.fold_messages(state, inputs.messages, now, log)
@@ -53,6 +56,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     detections = inputs.detections
     if inputs.frames:
         detections = (*detections, *perceive.detect(inputs.frames, state.scan, ctx.perception))
+    state = track.fold_tracks(state, before_map, inputs.scans, detections, now)
     state, reports = fold.fold_detections(state, detections)
     publish.extend(reports)
     state = fold.fold_belief(state, frames, reports)

@@ -5,7 +5,8 @@ detections at once, teammates' reports as they arrive, newest stamp wins) with i
 (m^2, row-major) and observer, for capture and for pointing the camera; and the track the
 policies predict with, folded in the belief's frame order (:func:`track`): the last detection
 and the velocity v^e from successive detections (exponentially smoothed finite differences,
-zero after a gap of :data:`VELOCITY_GAP_S`; ours). The belief grid
+zero after a gap of :data:`VELOCITY_GAP_S`; ours), or, with the tracker on (``game.tracking``),
+the JPDAF evader track's own or a teammate's (:func:`tracked`). The belief grid
 (:mod:`agent.estimation.belief`) carries the probability of where the evader is now.
 """
 
@@ -52,6 +53,25 @@ def sighted(
     if est.position is not None and (stamp_s < est.stamp_s or (newer_only and stamp_s == est.stamp_s)):
         return est
     return replace(est, position=position, stamp_s=stamp_s, observer=observer, covariance=covariance)
+
+
+def tracked(
+    est: EvaderEstimate,
+    position: Point,
+    stamp_s: float,
+    observer: RobotId,
+    covariance: tuple[float, float, float, float] | None,
+    velocity: Point,
+    newer_only: bool = True,
+) -> EvaderEstimate:
+    """The estimate after a tracker's evader state (position m, velocity m/s, at its last
+    detection ``stamp_s``): the sighting and the track at once; older ones are ignored."""
+    est = sighted(est, position, stamp_s, observer, covariance, newer_only)
+    if est.stamp_s != stamp_s or est.position != position:
+        return est
+    if stamp_s < est.detected_s:
+        return est
+    return replace(est, detected_s=stamp_s, detected_at=position, velocity=velocity)
 
 
 def track(est: EvaderEstimate, detections: list[tuple[float, Point]]) -> EvaderEstimate:

@@ -18,9 +18,11 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
-from agent.types import Pose2, RobotId
+from agent.types import Pose2, RobotId, Role
 
-PROTOCOL_VERSION = 2  # 2: EvaderReport footprints in metres (no cell indices), bearing-only sightings
+# 2: EvaderReport footprints in metres (no cell indices), bearing-only sightings;
+# 3: EvaderReport carries the tracked velocity
+PROTOCOL_VERSION = 3
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_MAP_CELLS = 4096 * 4096  # a 200 m square at 5 cm; bounds the decompressed size
 
@@ -58,7 +60,8 @@ class EvaderReport:
     belief cells (grids differ between robots once maps are built, so no cell indices cross
     the wire). A detection without a range (the laser did not see the marker's body) is
     bearing-only: ``position`` None, ``bearing_rad`` the team-frame bearing from the observer
-    with its standard deviation ``sigma_bearing_rad``.
+    with its standard deviation ``sigma_bearing_rad``. A report from the tracker carries the
+    evader track's mean (``position`` and ``velocity_mps``, m/s) and position covariance.
     """
 
     sender: RobotId
@@ -71,6 +74,7 @@ class EvaderReport:
     range_m: float = 8.0
     bearing_rad: float | None = None
     sigma_bearing_rad: float = 0.0
+    velocity_mps: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,6 +149,7 @@ def encode(msg: Message, game: str) -> bytes:
             "cov": list(msg.covariance) if msg.covariance is not None else None,
             "cam": [msg.pan_rad, msg.fov_rad, msg.range_m],
             "bearing": [msg.bearing_rad, msg.sigma_bearing_rad] if msg.bearing_rad is not None else None,
+            "vel": list(msg.velocity_mps) if msg.velocity_mps is not None else None,
             "frame": "team",
         }
     elif isinstance(msg, MapUpdate):
@@ -190,9 +195,12 @@ def _robot(text: Any, key: str) -> RobotId:
     if not isinstance(text, str):
         raise MessageError(f"field {key!r} must name a robot, got {text!r}")
     try:
-        return RobotId.parse(text)
+        rid = RobotId.parse(text)
     except ValueError as e:
         raise MessageError(f"field {key!r}: {text!r} is not a robot id") from e
+    if rid.role is Role.OBJECT:
+        raise MessageError(f"field {key!r}: {text!r} is a tracked object, not a robot")
+    return rid
 
 
 def decode(payload: bytes, game: str) -> Message:
@@ -232,7 +240,8 @@ def decode(payload: bytes, game: str) -> Message:
         sb = 0.0
         if bearing is not None:
             b, sb = bearing
-        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, b, sb)  # type: ignore[arg-type]
+        vel = _vec(d, "vel", 2, optional=True)
+        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, b, sb, vel)  # type: ignore[arg-type]
     if kind == "game_over":
         reason = d.get("reason")
         if reason not in _REASONS:

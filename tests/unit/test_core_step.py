@@ -5,15 +5,16 @@ from __future__ import annotations
 import copy
 import math
 
+import numpy as np
 import pytest
 
-from agent.config import load_config
+from agent.config import load_config, with_overrides
 from agent.coordination.policies import CAPTURE_AIM
 from agent.core.state import Inputs, build_context, initial_state
 from agent.core.step import step
 from agent.maps.loader import load_map
 from agent.protocol.messages import EvaderReport, GameOver, RobotState
-from agent.types import Detection, DetectionSet, Odometry, Pose2, RobotId, Role
+from agent.types import Detection, DetectionSet, LaserScan, Odometry, Pose2, RobotId, Role
 from agent.viz.events import VizGrid
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)
@@ -25,8 +26,11 @@ def odo(t: float, x: float, y: float, th: float = 0.0) -> Odometry:
     return Odometry(t, Pose2(0.0, 0.0, 0.0), 0.0, 0.0, truth=Pose2(x, y, th))
 
 
-def state_for(me: RobotId, x: float = 2.0, y: float = 7.0):  # type: ignore[no-untyped-def]
-    return initial_state(build_context(me, CFG, GRID, Pose2(x, y, 0.0)))
+SIGHTING = with_overrides(CFG, "game", tracking=False)  # the latest sighting, no tracker
+
+
+def state_for(me: RobotId, x: float = 2.0, y: float = 7.0, cfg=CFG):  # type: ignore[no-untyped-def]
+    return initial_state(build_context(me, cfg, GRID, Pose2(x, y, 0.0)))
 
 
 def test_step_does_not_modify_its_input_state() -> None:
@@ -49,8 +53,10 @@ def test_same_inputs_same_outputs() -> None:
 
 
 def test_pursuer_announces_capture_within_r_s() -> None:
-    """A pursuer that sees the evader 0.7 m ahead (r_s = 0.8 m) announces capture and stops."""
-    s = state_for(P1)
+    """Without the tracker, a pursuer that sees the evader 0.7 m ahead (r_s = 0.8 m) announces
+    capture at once and stops."""
+    cfg = with_overrides(CFG, "game", tracking=False)
+    s = initial_state(build_context(P1, cfg, GRID, Pose2(2.0, 7.0, 0.0)))
     det = DetectionSet(0.1, (Detection(0.0, 0.7),))
     s, out = step(s, Inputs(odometry=(odo(0.1, 2.0, 7.0),), detections=(det,)), 0.1)
     over = [m for m in out.publish if isinstance(m, GameOver)]
@@ -58,10 +64,39 @@ def test_pursuer_announces_capture_within_r_s() -> None:
     assert out.command == (0.0, 0.0) and s.phase == "stopped"
 
 
-def test_no_capture_beyond_r_s_and_pursuit_starts() -> None:
-    """At 3 m the pursuer reports the evader to the team and pursues instead, from the next
-    tick on (its own frames enter the belief together with its teammates')."""
+def _disc_scan(t: float, range_m: float, radius_m: float = 0.22) -> LaserScan:
+    """A 181-beam scan that sees only a disc straight ahead (nothing else within range)."""
+    b = np.linspace(-math.pi / 2, math.pi / 2, 181)
+    along, perp = range_m * np.cos(b), range_m * np.sin(b)
+    inside = (np.abs(perp) < radius_m) & (along > 0)
+    hit = along - np.sqrt(np.maximum(radius_m**2 - perp**2, 0.0))
+    r = np.where(inside, hit, 8.0)
+    return LaserScan(t, -math.pi / 2, math.pi / 180, r, 8.0, np.where(inside, 0, 1).astype(np.uint8))
+
+
+def test_pursuer_announces_capture_on_the_tracked_evader() -> None:
+    """With the tracker (the default), a marker sighting alone is not yet the evader: the body
+    the laser sees 0.7 m ahead is confirmed over a few scans, the marker makes it the evader,
+    and the pursuer announces capture on that track within a second."""
     s = state_for(P1)
+    announced = None
+    for k in range(1, 8):
+        t = round(0.2 * k, 3)
+        det = DetectionSet(t, (Detection(0.0, 0.7),))
+        s, out = step(s, Inputs((odo(t, 2.0, 7.0),), (_disc_scan(t, 0.7),), detections=(det,)), t)
+        over = [m for m in out.publish if isinstance(m, GameOver)]
+        if over:
+            announced = (t, over[0])
+            break
+        assert k > 1 or s.game_over is None  # one frame is not enough
+    assert announced is not None and announced[0] <= 1.0
+    assert announced[1].captured_by == P1 and announced[1].distance_m == pytest.approx(0.7, abs=0.1)
+
+
+def test_no_capture_beyond_r_s_and_pursuit_starts() -> None:
+    """Without the tracker, at 3 m the pursuer reports the evader to the team and pursues, from
+    the next tick on (its own frames enter the belief together with its teammates')."""
+    s = state_for(P1, cfg=SIGHTING)
     det = DetectionSet(0.1, (Detection(0.0, 3.0),))
     s, out = step(s, Inputs(odometry=(odo(0.1, 2.0, 7.0),), detections=(det,)), 0.1)
     assert not [m for m in out.publish if isinstance(m, GameOver)]
@@ -153,7 +188,7 @@ def test_a_confident_sighting_without_laser_range_never_clears_the_belief(range_
     sighting on a robot whose camera driver had no scan) was a *negative* observation that
     cleared the footprint where the evader stood. It is a bearing-only detection: mass along
     the bearing grows, and the report tells the team the bearing, not a miss."""
-    start = state_for(P1)
+    start = state_for(P1, cfg=SIGHTING)
     ahead = _mass_near(start, 5.0, 7.0, 0.6)  # the evader 3 m ahead, inside the camera's view
     det = DetectionSet(0.1, (Detection(0.0, range_m, confidence=0.9),))
     s, out = step(start, Inputs(odometry=(odo(0.1, 2.0, 7.0),), detections=(det,)), 0.1)
