@@ -145,8 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--detector",
         choices=SIM_DETECTORS,
-        help="--sim: evader detection from the world's model (oracle, default) or from rendered "
-        "camera images through the marker detector (camera)",
+        help="--sim: evader detection from rendered camera images through the marker detector "
+        "(camera, default: the path a robot runs) or from the world's detector model (oracle, "
+        "for comparisons)",
     )
     g = p.add_argument_group("Zenoh (as in the zenoh examples)")
     g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")

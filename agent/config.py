@@ -146,7 +146,8 @@ class SimConfig:
     speed: float = 1.0
     base: str = "sim"
     laser: str = "sim"
-    detector: str = "oracle"
+    # rendered images through the marker detector, as on a robot; "oracle": the world's model
+    detector: str = "camera"
     distractors: int = 4
     people: int = 0  # walkers in the world (sim_agent.world.people): laser and camera clutter, occluders
 

@@ -92,7 +92,7 @@ def fold_tracks(
     if ctx.me.role is not Role.PURSUER:
         return state
     t = tracker.evader(tracks)
-    if t is None or t.last_hit_s <= state.evader.detected_s:
+    if t is None or t.last_hit_s < state.evader.stamp_s:  # a teammate's is newer: keep it
         return state
     est = evader.tracked(
         state.evader, t.position, t.last_hit_s, ctx.me, t.position_covariance, t.velocity, newer_only=False

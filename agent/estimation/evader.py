@@ -67,10 +67,8 @@ def tracked(
     """The estimate after a tracker's evader state (position m, velocity m/s, at its last
     detection ``stamp_s``): the sighting and the track at once; older ones are ignored."""
     est = sighted(est, position, stamp_s, observer, covariance, newer_only)
-    if est.stamp_s != stamp_s or est.position != position:
-        return est
-    if stamp_s < est.detected_s:
-        return est
+    if est.stamp_s != stamp_s or est.position != position or stamp_s < est.detected_s:
+        return est  # an older or same-stamp report than the one held (``newer_only``)
     return replace(est, detected_s=stamp_s, detected_at=position, velocity=velocity)
 
 

@@ -68,6 +68,13 @@ class GameResult:
     """Every robot-person contact, whoever walked into whom (not in the robot collision counts)."""
     robot_person_blamed: list[dict[str, Any]] = field(default_factory=list)
     """The blamed contacts: {"t_s", "robot", "person"} (person id)."""
+    detector: str = "camera"
+    """How the pursuers saw the evader (``sim.detector``): rendered images or the world's model."""
+    tracking: bool = True
+    """Whether the evader estimate was the JPDAF track (``game.tracking``) or the latest sighting."""
+    evader_sensing: str = "laser"
+    """What the evader played against: its own laser's tracks, or the team's shared states
+    ("team", and always for the smart evader's worst case)."""
     version: str = agent.__version__
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -137,7 +144,7 @@ class Referee:
         return self.world.evader_distances().get(rid)
 
     def result(self) -> GameResult:
-        w, over = self.world, self.over
+        w, over, g = self.world, self.over, self.config.game
         captured = over is not None and over.reason == "capture"
         sep = w.min_pursuer_separation_m
         return GameResult(
@@ -166,4 +173,7 @@ class Referee:
             robot_person_contacts=len(w.crowd.blamed),
             robot_person_contacts_all=w.crowd.contacts_all,
             robot_person_blamed=[{"t_s": t, "robot": str(r), "person": p} for t, r, p in w.crowd.blamed],
+            detector=self.config.sim.detector,
+            tracking=self.config.game.tracking,
+            evader_sensing="team" if g.evader_policy == "smart" else g.evader_sensing,
         )

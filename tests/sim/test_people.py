@@ -27,6 +27,7 @@ P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EV
 
 
 def box_world(robots: list[tuple[RobotId, Pose2]], people: int = 1, **sim: object) -> World:
+    sim = {"detector": "oracle", **sim}
     cfg = SimConfig(odometry_error=0.0, laser_noise_m=0.0, people=people, seed=5, **sim)  # type: ignore[arg-type]  # SimConfig fields
     return World(box_room(), robots, cfg, RobotConfig(), np.random.default_rng(0))
 

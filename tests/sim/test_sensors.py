@@ -22,7 +22,7 @@ def test_laser_ranges_match_the_room_geometry() -> None:
     w = World(
         grid,
         [(P1, Pose2(5.0, 3.0, 0.0))],
-        SimConfig(laser_noise_m=0.0),
+        SimConfig(laser_noise_m=0.0, detector="oracle"),
         RobotConfig(),
         np.random.default_rng(0),
     )
@@ -48,7 +48,7 @@ def test_laser_noise_is_about_five_millimetres() -> None:
     clean = World(
         grid,
         [(P1, Pose2(5.0, 3.0, 0.0))],
-        SimConfig(laser_noise_m=0.0),
+        SimConfig(laser_noise_m=0.0, detector="oracle"),
         RobotConfig(),
         np.random.default_rng(4),
     )
@@ -61,7 +61,7 @@ def test_robots_are_visible_to_each_others_laser() -> None:
     w = World(
         box_room(),
         [(P1, Pose2(3.0, 3.0, 0.0)), (E0, Pose2(5.0, 3.0, 0.0))],
-        SimConfig(laser_noise_m=0.0),
+        SimConfig(laser_noise_m=0.0, detector="oracle"),
         RobotConfig(),
         np.random.default_rng(0),
     )
@@ -76,7 +76,7 @@ def test_no_return_beams_are_flagged_at_max_range() -> None:
     w = World(
         grid,
         [(P1, Pose2(2.0, 3.0, 0.0))],
-        SimConfig(laser_noise_m=0.0),
+        SimConfig(laser_noise_m=0.0, detector="oracle"),
         RobotConfig(),
         np.random.default_rng(0),
     )
@@ -91,7 +91,8 @@ def detector_world(evader: Pose2, wall: bool = False) -> World:
         data[:, 100] = OCCUPIED  # a wall at x = 5 m
         grid = type(grid)(data, grid.resolution_m, 0.0, 0.0)
     return World(
-        grid, [(P1, Pose2(2.0, 3.0, 0.0)), (E0, evader)], SimConfig(), RobotConfig(), np.random.default_rng(0)
+        grid, [(P1, Pose2(2.0, 3.0, 0.0)), (E0, evader)], SimConfig(detector="oracle"), RobotConfig(),
+        np.random.default_rng(0),
     )
 
 
@@ -112,7 +113,7 @@ def test_detector_respects_field_of_view_pan_and_range() -> None:
     w.set_camera_pan(P1, math.radians(90))
     assert len(w.camera(P1).detections) == 1
     far = detector_world(Pose2(9.5, 3.0, 0.0))
-    far.sim = SimConfig(camera_range_m=5.0)
+    far.sim = SimConfig(camera_range_m=5.0, detector="oracle")
     assert far.camera(P1).detections == ()
 
 

@@ -316,7 +316,7 @@ def test_clutter_rarely_makes_confirmed_tracks() -> None:
 
 
 def test_a_visible_track_not_seen_is_deleted_and_a_hidden_one_is_kept() -> None:
-    hist, _ = run([line((3.0, 0.0), (0.0, 0.0))], 1.0)
+    hist, _ = run([line((3.0, 0.0), (0.4, 0.0))], 1.0)  # walking away along the beam
     tracks = hist[-1]
     assert len(tracks.confirmed) == 1
     rng = np.random.default_rng(2)
@@ -331,3 +331,13 @@ def test_a_visible_track_not_seen_is_deleted_and_a_hidden_one_is_kept() -> None:
         if not deleted:
             kept = tr.tracks[0]
             assert kept.misses == 0 and kept.stamp_s == pytest.approx(1.0 + CFG.max_misses * DT)
+
+
+def test_a_body_that_never_moves_is_not_confirmed_unless_the_marker_sees_it() -> None:
+    """Structure the map lacks yet (a standing disc the laser keeps hitting) stays tentative,
+    and is dropped; the same standing body carrying the marker is confirmed as the evader."""
+    still = [line((3.0, 0.5), (0.0, 0.0))]
+    hist, _ = run(still, 2.0)
+    assert all(not tr.confirmed for tr in hist)
+    hist, _ = run(still, 2.0, evader=0)
+    assert hist[-1].confirmed and hist[-1].evader_id == hist[-1].confirmed[0].tid

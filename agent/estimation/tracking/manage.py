@@ -12,7 +12,9 @@ the scan under "this is an object" against "this was clutter" (a marker frame ad
 positive part: people carry no marker, so no marker is no evidence against them). A track is
 confirmed at ``confirm_score`` with ``confirm_hits`` detections: two detections near the
 predicted positions suffice, while clutter falling anywhere in a new track's wide gate gives
-little. Deletion: a tentative track below ``tentative_delete_score`` or older than
+little; and once it has moved ``confirm_moved_m`` from its birth or a marker has seen it (a
+body that never moves is structure the map being built lacks yet, ours). Deletion: a
+tentative track below ``tentative_delete_score`` or older than
 ``tentative_max_age_s``; a confirmed one after ``max_misses`` consecutive visible laser misses
 or when its position σ outgrows ``max_position_sigma_m`` (the evader's own, larger, limit
 for the evader track); and duplicates (two tracks on one body, see :func:`_drop_duplicates`).
@@ -57,6 +59,7 @@ def new_track(tid: int, meas: Measurement, stamp_s: float, cfg: TrackerConfig) -
         tid, (meas.position[0], meas.position[1], 0.0, 0.0), cov, stamp_s, TrackStatus.TENTATIVE,
         hits=1, score=0.0, misses=0, born_s=stamp_s, last_hit_s=stamp_s, evader_llr=llr,
         marker_hits=1 if marker else 0, last_marker_s=stamp_s if marker else -math.inf,
+        born_at=meas.position,
     )
 
 
@@ -98,7 +101,9 @@ def record(
     hits = track.hits + int(detected)
     status = track.status
     if status is TrackStatus.TENTATIVE and score >= cfg.confirm_score and hits >= cfg.confirm_hits:
-        status = TrackStatus.CONFIRMED
+        moved = math.dist(track.position, track.born_at) >= cfg.confirm_moved_m
+        if moved or track.marker_hits > 0:
+            status = TrackStatus.CONFIRMED
     if detected:
         return replace(track, score=score, hits=hits, status=status, misses=0, last_hit_s=stamp_s)
     return replace(track, score=score, status=status, misses=track.misses + int(can_miss))

@@ -79,6 +79,7 @@ class Track:
     evader_llr: float = 0.0
     marker_hits: int = 0
     last_marker_s: float = -math.inf
+    born_at: Point = (math.nan, math.nan)  # where the track started (m): has it moved since?
 
     @property
     def confirmed(self) -> bool:
@@ -153,6 +154,9 @@ class TrackerConfig:
     marker_clutter_per_m2: float = 0.005  # marker detections on no object at all, per m^2
     confirm_score: float = 9.0  # track score confirming a track: two close detections after birth
     confirm_hits: int = 3  # and at least this many detections (the birth included)
+    # and it moved this far from where it was born, or a marker saw it: what never moves is
+    # structure the map lacks yet (a wall piece, a door jamb), not a walker (ours)
+    confirm_moved_m: float = 0.3
     tentative_delete_score: float = -3.0  # a tentative track this far below its birth is clutter
     tentative_max_age_s: float = 3.0  # a tentative track not confirmed by then is dropped
     max_score: float = 50.0  # the score saturates: an old track can still be overturned
