@@ -63,6 +63,7 @@ class VizTiming:
     belief_ticks: int = 10  # the belief image (a few thousand cells)
     role_ticks: int = 5  # role labels and the team's targets
     map_ticks: int = 20  # the SLAM team map (a merge of every teammate's map)
+    track_ticks: int = 2  # the tracks (a few points): every laser scan
 
 
 @dataclass(frozen=True, slots=True)

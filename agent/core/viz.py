@@ -16,6 +16,7 @@ from agent.core.state import AgentState
 from agent.estimation import belief as bel
 from agent.estimation.belief import Belief, BeliefGrid
 from agent.estimation.occupancy import LogOddsGrid, occupied_255
+from agent.estimation.tracking.tracks import Track, Tracks
 from agent.maps.frontiers import frontiers
 from agent.types import Point
 from agent.viz.events import VizGrid, VizItem, VizLines, VizPoints, VizText
@@ -62,6 +63,8 @@ def items(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
         out.append(VizPoints(f"{base}/capture_points", d.slots, 0.1, (255, 0, 200)))
         estimate = (d.evader,) if d.evader is not None else ()
         out.append(VizPoints(f"{base}/evader_estimate", estimate, 0.2, (255, 60, 60)))
+    if state.tracks is not before.tracks and state.tick % every.track_ticks == 0:
+        out.extend(_tracks(state.tracks, f"{base}/tracks"))
     if state.belief is not None and state.tick % every.belief_ticks == 1:
         out.append(_belief_image(state.world.cells, state.belief, f"{base}/belief"))
     if state.own_map is not None and state.tick % every.map_ticks == 1:
@@ -75,6 +78,20 @@ def items(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
     if state.tick == 1:
         out.append(VizText("events", f"{me} started"))
     return tuple(out)
+
+
+def _tracks(tracks: Tracks, path: str) -> tuple[VizPoints, VizPoints]:
+    """The confirmed tracks, labelled with their id and speed: the evader's red, the others
+    (people, robots the laser sees) grey."""
+    def points(shown: tuple[Track, ...], sub: str, colour: tuple[int, int, int]) -> VizPoints:
+        labels = tuple(f"#{t.tid} {t.speed_mps:.1f} m/s" for t in shown)
+        return VizPoints(f"{path}/{sub}", tuple(t.position for t in shown), 0.25, colour, labels)
+
+    ev = tracks.evader_id
+    return (
+        points(tuple(t for t in tracks.confirmed if t.tid == ev), "evader", (255, 60, 60)),
+        points(tuple(t for t in tracks.confirmed if t.tid != ev), "bodies", (170, 170, 170)),
+    )
 
 
 def _map_image(grid: LogOddsGrid, path: str) -> VizGrid:

@@ -15,7 +15,7 @@ from agent.core.step import step
 from agent.maps.loader import load_map
 from agent.protocol.messages import EvaderReport, GameOver, RobotState
 from agent.types import Detection, DetectionSet, LaserScan, Odometry, Pose2, RobotId, Role
-from agent.viz.events import VizGrid
+from agent.viz.events import VizGrid, VizPoints
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)
 CFG = load_config(None)
@@ -80,10 +80,12 @@ def test_pursuer_announces_capture_on_the_tracked_evader() -> None:
     and the pursuer announces capture on that track within a second."""
     s = state_for(P1)
     announced = None
+    drawn: list[VizPoints] = []
     for k in range(1, 8):
         t = round(0.2 * k, 3)
         det = DetectionSet(t, (Detection(0.0, 0.7),))
         s, out = step(s, Inputs((odo(t, 2.0, 7.0),), (_disc_scan(t, 0.7),), detections=(det,)), t)
+        drawn += [v for v in out.viz if isinstance(v, VizPoints) and v.path.endswith("tracks/evader")]
         over = [m for m in out.publish if isinstance(m, GameOver)]
         if over:
             announced = (t, over[0])
@@ -91,6 +93,7 @@ def test_pursuer_announces_capture_on_the_tracked_evader() -> None:
         assert k > 1 or s.game_over is None  # one frame is not enough
     assert announced is not None and announced[0] <= 1.0
     assert announced[1].captured_by == P1 and announced[1].distance_m == pytest.approx(0.7, abs=0.1)
+    assert any(v.positions and math.dist(v.positions[0], (2.7, 7.0)) < 0.1 for v in drawn)  # shown
 
 
 def test_no_capture_beyond_r_s_and_pursuit_starts() -> None:
