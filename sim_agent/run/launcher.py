@@ -75,12 +75,20 @@ def summary(result: GameResult, explore_target: float | None = None) -> str:
     )
     lines = [
         f"map {result.map}, seed {result.seed}, {result.pursuers} pursuers, "
-        + (f"prior map {result.prior_map}" if result.prior_map else "blank maps"),
+        + (f"prior map {result.prior_map}" if result.prior_map else "blank maps")
+        + (f", {result.people} people" if result.people else "")
+        + f"; {result.detector} detector, "
+        + ("JPDAF tracker" if result.tracking else "latest sighting")
+        + f", evader senses by {'its laser' if result.evader_sensing == 'laser' else 'the team bus'}",
         _outcome(result, explore_target),
         f"explored {result.explored_fraction:.0%} of the building" + (f" ({marks})" if marks else ""),
         f"collisions: robot-wall {result.robot_wall_collisions}, "
         f"robot-robot {result.robot_robot_collisions}; "
         f"closest pursuers {result.min_pursuer_separation_m} m"
+        + (
+            f"; robot-person {result.robot_person_contacts_all} "
+            f"({result.robot_person_contacts} the robot's fault)" if result.people else ""
+        )
         + "".join(
             f"; contact {c['robot']}-{c['other']} at t={c['t_s']} s" for c in result.robot_robot_contacts
         ),

@@ -15,7 +15,7 @@ from agent.config import MAX_SIM_PEOPLE, Config, ConfigError, RobotConfig, SimCo
 from agent.estimation.perception.markers import MarkerConfig, threshold_marker
 from agent.maps.loader import load_map
 from agent.types import DetectionSet, Pose2, RobotId, Role
-from sim_agent.run.launcher import _child_args
+from sim_agent.run.launcher import _child_args, summary
 from sim_agent.run.lockstep import LockstepGame, setup_world
 from sim_agent.world.camera_render import MarkerPanel, render_frame
 from sim_agent.world.people import MARKER_LIKE_SHIRTS, SHIRTS, START_AWAY_M, Person
@@ -332,3 +332,7 @@ def test_a_short_lockstep_game_with_people() -> None:
     assert res.people == 5 and res.robot_person_contacts == len(res.robot_person_blamed)
     assert res.robot_person_contacts <= res.robot_person_contacts_all
     assert GameResult(**json.loads(res.to_json())) == res
+    assert res.detector == "camera" and res.tracking and res.evader_sensing == "laser"  # the defaults
+    text = summary(res)
+    assert "5 people; camera detector, JPDAF tracker, evader senses by its laser" in text
+    assert f"robot-person {res.robot_person_contacts_all} ({res.robot_person_contacts} the robot's fault)" in text
