@@ -335,4 +335,5 @@ def test_a_short_lockstep_game_with_people() -> None:
     assert res.detector == "camera" and res.tracking and res.evader_sensing == "laser"  # the defaults
     text = summary(res)
     assert "5 people; camera detector, JPDAF tracker, evader senses by its laser" in text
-    assert f"robot-person {res.robot_person_contacts_all} ({res.robot_person_contacts} the robot's fault)" in text
+    blamed = f"({res.robot_person_contacts} the robot's fault)"
+    assert f"robot-person {res.robot_person_contacts_all} {blamed}" in text
