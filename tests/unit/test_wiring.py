@@ -101,7 +101,8 @@ def test_drivers_are_closed_when_the_bus_cannot_be_opened() -> None:
 def test_only_robots_have_a_default_clock() -> None:
     clock = default_clock(RunMode.ROBOT)
     assert isinstance(clock, MonotonicClock) and isinstance(clock, Clock)
-    assert abs(clock.now() - time.monotonic()) < 1.0  # the drivers' default time source
+    # it advances as the monotonic clock (the drivers' timers), on the team's origin
+    assert abs((clock.now() - time.monotonic()) - (time.time() - time.monotonic())) < 1.0
     for mode in (RunMode.SIM_PROCESS, RunMode.LOCKSTEP):
         with pytest.raises(ValueError, match="world's clock"):
             default_clock(mode)
@@ -176,3 +177,15 @@ def test_nothing_is_drawn_unless_a_visualizer_is_attached(watched: bool) -> None
     assert runner.state.ctx.viz.drawn is watched
     assert bool(out.viz) is watched
     assert bool(rec.items) is watched
+
+
+def test_the_robot_clock_is_monotonic_on_the_teams_time_origin() -> None:
+    """Two robots' stamps must be comparable: the robot clock counts from the Unix epoch (not
+    the host's boot, as time.monotonic does) and still never goes back."""
+    import time
+
+    clock = MonotonicClock()
+    a = clock.now()
+    assert abs(a - time.time()) < 1.0
+    assert abs(a - time.monotonic()) > 1e6  # not seconds since boot
+    assert clock.now() >= a and MonotonicClock().now() >= a  # one origin for every instance
