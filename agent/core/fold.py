@@ -7,18 +7,30 @@ frames and reports for the belief); none mutates what it is given.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from agent.config import Localization, PursuitPolicy
 from agent.core import mapping, track
-from agent.core.state import AgentContext, AgentState, Peers
+from agent.core.state import AgentContext, AgentState, Peers, RejectCounts
 from agent.estimation import belief as bel
 from agent.estimation import evader, map_merge
 from agent.estimation.belief import Frame
+from agent.estimation.evader import EvaderEstimate
 from agent.estimation.localization import localize, mask_robots
 from agent.estimation.occupancy import GridConfig, LogOddsGrid, integrate_scan
 from agent.navigation.clearance import surroundings
-from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
+from agent.protocol.messages import (
+    MAX_MAP_CELLS,
+    EvaderReport,
+    GameOver,
+    MapUpdate,
+    Message,
+    MessageError,
+    RobotState,
+    check_plausible,
+)
 from agent.types import DetectionSet, LaserScan, LogLevel, Odometry, Point, RobotId, Role
 
 Log = list[tuple[LogLevel, str]]
@@ -130,20 +142,151 @@ def report_frame(r: EvaderReport) -> Frame:
     )
 
 
+@dataclass(frozen=True, slots=True)
+class Plausibility:
+    """What a peer's message must satisfy before this agent uses it (:func:`fold_messages`)."""
+
+    future_s: float = 5.0  # team clocks agree to well under a second; a loaded loop lags a few
+    past_s: float = 60.0  # older news says nothing of now (and the belief folds it unpredicted)
+    capture_margin_m: float = 1.0  # beyond r_s, for a claim: a tick of latency and two estimates' errors
+    evidence_fresh_s: float = 1.0  # a teammate's pose or the evader estimate this old still counts
+    outlier_sigma: float = 5.0  # a report this many sigmas off this agent's fresh estimate is an outlier
+    pose_sigma_m: float = 0.25  # each robot's position error in the team frame (SLAM), added to both sides
+    max_team_map_cells: int = MAX_MAP_CELLS  # the team map's bound: a 200 m square at 5 cm
+
+
+PLAUSIBLE = Plausibility()
+_WHY = {
+    "invalid": "it fails the protocol's plausibility check",
+    "future": "it is stamped too far in the future",
+    "stale": "it is stamped too far in the past",
+    "map_resolution": "its map is not on the team grid's resolution",
+    "map_extent": "its map would grow the team map beyond its bound",
+    "game_over": "the evidence here does not support its end of the game",
+    "outlier": "its evader position is many sigmas off the fresh estimate (down-weighted)",
+}
+
+
+def _reject(rejected: RejectCounts, kind: str, m: Message, log: Log) -> RejectCounts:
+    """``rejected`` with one more ``kind``; a WARN line the first time a kind is seen."""
+    if getattr(rejected, kind) == 0:
+        more = "further ones are counted, not logged"
+        who = m.sender if isinstance(m.sender, RobotId) else "an unnamed sender"
+        log.append((LogLevel.WARN, f"message from {who} dropped or discounted: {_WHY[kind]} ({more})"))
+    return rejected.add(kind)
+
+
+def _implausible(state: AgentState, m: Message, maps: dict[RobotId, MapUpdate], now: float,
+                 cfg: Plausibility) -> str | None:
+    """Why a peer's message cannot be used (a :class:`RejectCounts` field name), or None."""
+    try:
+        check_plausible(m)
+    except MessageError:
+        return "invalid"
+    if m.stamp_s > now + cfg.future_s:
+        return "future"
+    if m.stamp_s < now - cfg.past_s:
+        return "stale"
+    if isinstance(m, MapUpdate) and m.sender.role is Role.PURSUER and state.ctx.me.role is Role.PURSUER:
+        if not math.isclose(m.resolution_m, GridConfig().resolution_m, rel_tol=1e-9):
+            return "map_resolution"
+        own = state.own_map
+        if own is not None:
+            others = [g for r, g in sorted(maps.items()) if r != m.sender]
+            rows, cols = map_merge.merged_shape([own, *others, m])
+            if rows * cols > cfg.max_team_map_cells:
+                return "map_extent"
+    return None
+
+
+def _outlier(state: AgentState, est: EvaderEstimate, m: EvaderReport, cfg: Plausibility) -> float | None:
+    """The squared distance between a teammate's reported evader position and this agent's
+    estimate when that is fresh (within ``evidence_fresh_s`` of the report) and the report
+    lies more than ``outlier_sigma`` sigmas from it (Mahalanobis, both covariances, each
+    robot's pose error and the evader's motion between the stamps); None when consistent or
+    when there is nothing fresh to compare with."""
+    if m.position is None or est.position is None or abs(m.stamp_s - est.stamp_s) > cfg.evidence_fresh_s:
+        return None
+    moved = state.ctx.config.game.evader_speed_mps * abs(m.stamp_s - est.stamp_s)
+    floor = 2.0 * cfg.pose_sigma_m**2 + moved**2
+    s = np.diag([floor, floor])
+    for c in (m.covariance, est.covariance):
+        if c is not None:
+            s = s + np.array(c, dtype=np.float64).reshape(2, 2)
+    d = np.subtract(m.position, est.position)
+    m2 = float(d @ np.linalg.solve(s, d))
+    return float(d @ d) if m2 > cfg.outlier_sigma**2 else None
+
+
+def _downweighted(r: EvaderReport, spread_m2: float) -> Frame:
+    """An outlying report as weak belief evidence: its covariance widened by the squared
+    disagreement, so it nudges the belief without moving it (and is no sighting)."""
+    f = report_frame(r)
+    c = f.covariance or (0.0, 0.0, 0.0, 0.0)
+    return replace(f, covariance=(c[0] + spread_m2, c[1], c[2], c[3] + spread_m2))
+
+
+def _plausible_end(state: AgentState, m: GameOver, peers: dict[RobotId, RobotState],
+                   seen: dict[RobotId, float], est: EvaderEstimate, now: float, cfg: Plausibility) -> bool:
+    """Whether to believe a game-over announcement. The referee's (``Role.WORLD``) always; a
+    robot's only as a capture by a pursuer (a pursuer claims only its own). The claim is
+    checked where this agent has evidence: the capturing pursuer's position (this robot's
+    own pose, else that pursuer's last state heard within ``evidence_fresh_s``) must be within
+    r_s + ``capture_margin_m`` of the evader (this robot's own pose for the evader, else its
+    evader estimate if at most ``evidence_fresh_s`` old). Without evidence either way the
+    claim is believed: a pursuer that has lost sight of the evader cannot gainsay one that
+    sees it."""
+    if m.sender.role is Role.WORLD:
+        return True
+    by = m.captured_by
+    if m.reason != "capture" or by is None or by.role is not Role.PURSUER:
+        return False
+    if m.sender.role is Role.PURSUER and m.sender != by:
+        return False
+    me, pose = state.ctx.me, state.pose
+    claimant: Point | None = None
+    if by == me:
+        claimant = (pose.x_m, pose.y_m) if pose is not None else None
+    elif by in peers and now - seen.get(by, -math.inf) <= cfg.evidence_fresh_s:
+        claimant = (peers[by].pose.x_m, peers[by].pose.y_m)
+    target: Point | None = None
+    if me.role is Role.EVADER:
+        target = (pose.x_m, pose.y_m) if pose is not None else None
+    elif est.position is not None and now - est.stamp_s <= cfg.evidence_fresh_s:
+        target = est.position
+    if claimant is None or target is None:
+        return True
+    return math.dist(claimant, target) <= state.ctx.config.game.capture_radius_m + cfg.capture_margin_m
+
+
 def fold_messages(
-    state: AgentState, msgs: tuple[Message, ...], now: float, log: Log
+    state: AgentState, msgs: tuple[Message, ...], now: float, log: Log, cfg: Plausibility = PLAUSIBLE
 ) -> tuple[AgentState, list[Frame]]:
     """Peers' states, teammates' evader reports (as belief frames and sightings), shared
-    maps and the game's end."""
+    maps and the game's end.
+
+    Nothing is used unchecked (``cfg``): a message that fails the protocol's plausibility
+    check, or is stamped more than ``future_s`` ahead of ``now`` or ``past_s`` behind it, is
+    dropped; so is a map on another resolution than the team grid's or one that would grow the
+    team map beyond ``max_team_map_cells``, and an end of game the evidence here does not
+    support (:func:`_plausible_end`, judged on the tick's last states). A teammate's evader
+    report far off this agent's fresh estimate (:func:`_outlier`) is no sighting and enters the
+    belief down-weighted. Each is counted in ``state.rejected``, the first of a kind logged."""
     if not msgs:
         return state, []
     me = state.ctx.me
     peers, seen = dict(state.peers.states), dict(state.peers.seen_s)
     est, over, lost = state.evader, state.game_over, state.peers.lost
     maps = state.peer_maps
+    rejected = state.rejected
     frames: list[Frame] = []
+    ends: list[GameOver] = []
     for m in msgs:
         if m.sender == me:
+            continue
+        why = _implausible(state, m, maps, now, cfg)
+        if why is not None:
+            rejected = _reject(rejected, why, m, log)
             continue
         if isinstance(m, RobotState):
             peers[m.sender] = m
@@ -152,6 +295,11 @@ def fold_messages(
                 lost = lost - {m.sender}
                 log.append((LogLevel.INFO, f"peer {m.sender} is back"))
         elif isinstance(m, EvaderReport):
+            spread = _outlier(state, est, m, cfg)
+            if spread is not None:
+                rejected = _reject(rejected, "outlier", m, log)
+                frames.append(_downweighted(m, spread))
+                continue
             frames.append(report_frame(m))
             if m.position is not None and m.velocity_mps is not None:
                 est = evader.tracked(est, m.position, m.stamp_s, m.sender, m.covariance, m.velocity_mps)
@@ -161,11 +309,19 @@ def fold_messages(
         elif isinstance(m, MapUpdate):
             if m.sender.role is me.role and m.sender.role is Role.PURSUER:
                 maps = {**maps, m.sender: m}
-        elif isinstance(m, GameOver) and over is None:
+        elif isinstance(m, GameOver):
+            ends.append(m)
+    for m in ends:
+        if over is not None:
+            break
+        if _plausible_end(state, m, peers, seen, est, now, cfg):
             over = m
             log.append((LogLevel.INFO, f"game over ({m.reason}) announced by {m.sender}"))
+        else:
+            rejected = _reject(rejected, "game_over", m, log)
     team = replace(state.peers, states=peers, seen_s=seen, lost=lost)
-    return replace(state, peers=team, peer_maps=maps, evader=est, game_over=over), frames
+    state = replace(state, peers=team, peer_maps=maps, evader=est, game_over=over, rejected=rejected)
+    return state, frames
 
 
 def fold_lost(state: AgentState, lost: tuple[RobotId, ...], log: Log) -> AgentState:

@@ -8,7 +8,7 @@ read-only), so "replace, never mutate" is enforced by the types, not a conventio
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from agent.config import Config, Localization
 from agent.coordination.policies import Decision
@@ -131,6 +131,23 @@ class Peers:
 
 
 @dataclass(frozen=True, slots=True)
+class RejectCounts:
+    """Peer messages this agent dropped or discounted, by kind (:func:`agent.core.fold.fold_messages`)."""
+
+    invalid: int = 0  # failed the codec's plausibility check (a message that was not decoded here)
+    future: int = 0  # stamped too far ahead of this agent's clock
+    stale: int = 0  # stamped too far behind it
+    map_resolution: int = 0  # a map on another lattice than the team grid's
+    map_extent: int = 0  # a map that would grow the team map beyond its bound
+    game_over: int = 0  # an end of game the evidence here does not support
+    outlier: int = 0  # an evader report many sigmas off this agent's fresh estimate (down-weighted)
+
+    def add(self, kind: str) -> RejectCounts:
+        """One more of ``kind`` (a field name)."""
+        return replace(self, **{kind: getattr(self, kind) + 1})
+
+
+@dataclass(frozen=True, slots=True)
 class AgentState:
     """Everything the agent remembers between ticks (frozen; see the module docstring).
 
@@ -145,7 +162,8 @@ class AgentState:
     ``localizer`` the SLAM filter and map (``--localization slam``), ``peer_maps`` the latest
     map each teammate shared and ``map_sent_s`` when this robot last shared its own;
     ``tracks`` the JPDAF tracks of the moving bodies this robot's sensors see (the evader's
-    among them, once the marker confirms it).
+    among them, once the marker confirms it); ``rejected`` the peer messages dropped or
+    discounted as implausible, by kind.
     """
 
     ctx: AgentContext
@@ -175,6 +193,7 @@ class AgentState:
     mapper: LogOddsGrid | None = None
     mapped_scans: int = 0
     tracks: Tracks = field(default_factory=Tracks)
+    rejected: RejectCounts = field(default_factory=RejectCounts)
 
     @property
     def world(self) -> KnownMap:

@@ -12,7 +12,9 @@ The paper's eq. (4)-(5) restricted to the evader part (the map is known here):
   with zero column sums, so the walk conserves mass exactly, keeps it on free cells and has
   the uniform belief as its stationary state. The step probability ``p`` matches a diffusion
   coefficient ``D = v_e^2 tau / 2`` (a walker at the evader's speed that keeps its heading for
-  ``tau`` = 2.5 s); longer gaps are split into sub-steps.
+  ``tau`` = 2.5 s); longer gaps are split into sub-steps, at most :data:`MAX_PREDICT_STEPS`
+  of them: beyond, the belief is the walk's stationary state (:func:`stationary`), so a
+  prediction costs a bounded time whatever the gap.
 * **Update** (eq. 5, "evader state update", the sensor model of Vidal et al.): a camera frame
   without the evader multiplies every free cell inside the camera footprint by the miss
   probability ``q`` (footprint = field of view around the pan, up to the range, cut by walls
@@ -38,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import distance_transform_edt
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from agent.maps.grid import UNKNOWN, OccupancyGrid
 from agent.maps.planning import PlanningGrid
@@ -54,6 +56,7 @@ RAY_STEP_RAD = 0.06
 RAY_SAMPLE = 1.5  # occlusion cells between samples: walls are at least 2 cells thick across
 OCCLUSION_M = 0.1
 MAX_RANGE_M = 12.0
+MAX_PREDICT_STEPS = 3000  # 600 s of STEP_S steps (twice game.max_time_s): unseen that long, it is anywhere
 _W_FULL = 6.0  # 4 lateral (1) + 4 diagonal (1/2) neighbour weights
 
 
@@ -297,15 +300,33 @@ def _frozen(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def predict(bg: BeliefGrid, p: NDArray[np.float64], dt_s: float) -> NDArray[np.float64]:
-    """The belief ``dt_s`` seconds later under the random-walk motion model (a new array)."""
-    if dt_s <= 0.0:
+    """The belief ``dt_s`` seconds later under the random-walk motion model (a new array).
+
+    At most :data:`MAX_PREDICT_STEPS` sub-steps (~50 ms on the corridor's 1,800 cells): a
+    longer gap (or an infinite one) gives the walk's limit, :func:`stationary`. The cut-off
+    bounds the cost; it is not the mixing time (on the corridor, 600 s after a sighting the
+    walk is still 20:1 off uniform): honest agents fold a frame every camera period, so only
+    a stalled loop or a forged stamp asks for such gaps."""
+    if not dt_s > 0.0:  # NaN too
         return p
+    if dt_s > MAX_PREDICT_STEPS * STEP_S:
+        return stationary(bg, p)
     n = max(1, math.ceil(dt_s / STEP_S - 1e-9))
     step = min(1.0, 3.0 * bg.diffusion_m2ps * (dt_s / n) / bg.resolution_m**2)
     out = p
     for _ in range(n):
         out = out + step * (bg.laplacian @ out)
     return out
+
+
+def stationary(bg: BeliefGrid, p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Where the random walk converges from ``p``: uniform over each connected region of
+    linked cells, with the mass ``p`` holds there (the walk never moves mass between regions,
+    and its stationary state within one is uniform)."""
+    n, label = connected_components(bg.laplacian, directed=False)
+    mass = np.bincount(label, weights=p, minlength=n)
+    size = np.bincount(label, minlength=n)
+    return np.asarray(mass[label] / size[label], dtype=np.float64)
 
 
 def footprint(

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from agent.estimation.occupancy import GridConfig, LogOddsGrid
 from agent.protocol.messages import MAP_LOGODDS_SCALE, MapUpdate
@@ -32,6 +34,39 @@ def from_update(m: MapUpdate) -> LogOddsGrid:
     return LogOddsGrid(data, m.resolution_m, m.origin_x_m, m.origin_y_m)
 
 
+class Placed(Protocol):
+    """A grid placed in the team frame: a :class:`LogOddsGrid` or a :class:`MapUpdate`."""
+
+    @property
+    def logodds(self) -> NDArray[np.generic]: ...
+    @property
+    def resolution_m(self) -> float: ...
+    @property
+    def origin_x_m(self) -> float: ...
+    @property
+    def origin_y_m(self) -> float: ...
+
+
+def _layout(grids: Sequence[Placed]) -> tuple[list[tuple[int, int]], int, int, int, int]:
+    """Each grid's (column, row) offset on the first grid's lattice, and the merged box's
+    left, bottom, right and top (cells on that lattice)."""
+    res = grids[0].resolution_m
+    x0, y0 = grids[0].origin_x_m, grids[0].origin_y_m
+    offsets = [(round((g.origin_x_m - x0) / res), round((g.origin_y_m - y0) / res)) for g in grids]
+    left = min(c for c, _ in offsets)
+    down = min(r for _, r in offsets)
+    right = max(c + g.logodds.shape[1] for (c, _), g in zip(offsets, grids, strict=True))
+    up = max(r + g.logodds.shape[0] for (_, r), g in zip(offsets, grids, strict=True))
+    return offsets, left, down, right, up
+
+
+def merged_shape(grids: Sequence[Placed]) -> tuple[int, int]:
+    """(rows, columns) of the grid :func:`merge` would make of ``grids`` (same resolution),
+    without making it: so a receiver can refuse a map that would grow the team map too far."""
+    _, left, down, right, up = _layout(grids)
+    return up - down, right - left
+
+
 def merge(grids: Sequence[LogOddsGrid], config: GridConfig | None = None) -> LogOddsGrid:
     """One grid covering all of ``grids``: log-odds summed per cell and clamped to the
     mapper's limits. All grids must share the resolution; origins are snapped to the first
@@ -43,11 +78,7 @@ def merge(grids: Sequence[LogOddsGrid], config: GridConfig | None = None) -> Log
     if any(not math.isclose(g.resolution_m, res, rel_tol=1e-9) for g in grids):
         raise ValueError("maps to merge must share one resolution")
     x0, y0 = grids[0].origin_x_m, grids[0].origin_y_m
-    offsets = [(round((g.origin_x_m - x0) / res), round((g.origin_y_m - y0) / res)) for g in grids]
-    left = min(c for c, _ in offsets)
-    down = min(r for _, r in offsets)
-    right = max(c + g.logodds.shape[1] for (c, _), g in zip(offsets, grids, strict=True))
-    up = max(r + g.logodds.shape[0] for (_, r), g in zip(offsets, grids, strict=True))
+    offsets, left, down, right, up = _layout(grids)
     out = np.zeros((up - down, right - left), dtype=np.float32)
     for (c, r), g in zip(offsets, grids, strict=True):
         h, w = g.logodds.shape

@@ -5,6 +5,10 @@ each 100 ms cycle (paced to wall time times ``sim.speed``), applies the velocity
 robots' simulated drivers send, and publishes a status summary every simulated second for
 launchers and dashboards. It starts the clock once every robot's liveliness token is up, and
 takes a robot out of the game when its token disappears.
+
+No received message can stop it: whatever a callback, the decoder or the referee raises on
+one message is caught, counted (``invalid_messages``, ``failed_messages`` in the result's
+``extra``) and logged once.
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ class WorldServer:
         self._msgs: deque[bytes] = deque(maxlen=4096)
         self._lost: deque[RobotId] = deque(maxlen=64)
         self.invalid = 0
+        self.failed = 0  # messages whose handling raised (callbacks, referee): contained, counted
         self._pubs = {
             r: session.declare_publisher(keys.sim_topic(self.game, r, "sensors"), express=True)
             for r in robots
@@ -107,21 +112,41 @@ class WorldServer:
                 self._emulators.append(lms)
                 self.ports[rid]["laser"] = lms.url
 
+    def _contain(self, what: str, e: BaseException) -> None:
+        """Count a failure on one message; log the first (a flood must not flood the log)."""
+        with self._lock:
+            self.failed += 1
+            first = self.failed == 1
+        if first:
+            log.warning("%s failed on a message (%s: %.200s); such failures are counted",
+                        what, type(e).__name__, e)
+
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        rid = keys.robot_from_key(str(sample.key_expr))
-        if rid is not None:
-            with self._lock:
-                self._commands.append((rid, sample.payload.to_bytes()))
+        try:
+            rid = keys.robot_from_key(str(sample.key_expr))
+            if rid is not None:
+                payload = sample.payload.to_bytes()
+                with self._lock:
+                    self._commands.append((rid, payload))
+        except Exception as e:
+            self._contain("command callback", e)
 
     def _on_msg(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            self._msgs.append(sample.payload.to_bytes())
+        try:
+            payload = sample.payload.to_bytes()
+            with self._lock:
+                self._msgs.append(payload)
+        except Exception as e:
+            self._contain("message callback", e)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        rid = keys.robot_from_key(str(sample.key_expr))
-        if rid is not None and sample.kind == zenoh.SampleKind.DELETE:
-            with self._lock:
-                self._lost.append(rid)
+        try:
+            rid = keys.robot_from_key(str(sample.key_expr))
+            if rid is not None and sample.kind == zenoh.SampleKind.DELETE:
+                with self._lock:
+                    self._lost.append(rid)
+        except Exception as e:
+            self._contain("liveliness callback", e)
 
     def wait_for_robots(self, timeout_s: float) -> set[RobotId]:
         """Block until every robot's agent is up; returns the missing ones (empty = all)."""
@@ -143,19 +168,28 @@ class WorldServer:
             except FrameError:
                 self.invalid += 1
                 continue
+            except Exception as e:  # the codec's own error is FrameError; anything else is contained
+                self._contain("command decoder", e)
+                continue
             with self._world_lock:
                 # robots on the P2OS emulator take their velocity from it, not from here
                 if vel is not None and "base" not in self.ports[rid]:
                     self.world.command(rid, *vel)
                 if pan is not None:
                     self.world.set_camera_pan(rid, pan)
-        decoded = []
         for payload in msgs:
             try:
-                decoded.append(wire.decode(payload, self.game))
+                msg = wire.decode(payload, self.game)
             except wire.MessageError:
                 self.invalid += 1
-        self.referee.observe(decoded)
+                continue
+            except Exception as e:  # decode raises only MessageError; this is the last guard
+                self._contain("message decoder", e)
+                continue
+            try:
+                self.referee.observe([msg])
+            except Exception as e:
+                self._contain("referee", e)
         for rid in lost:
             if self.referee.over is None and rid in self.world.robots and self.world.robots[rid].active:
                 log.warning("%s left the game (liveliness token gone)", rid)
@@ -231,6 +265,8 @@ class WorldServer:
                 self._status.put(msgpack.packb(self.status(), use_bin_type=True))
         result = self.referee.result()
         result.extra["invalid_messages"] = self.invalid
+        if self.failed:
+            result.extra["failed_messages"] = self.failed
         self._status.put(msgpack.packb(self.status(result), use_bin_type=True))
         return result
 

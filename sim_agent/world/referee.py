@@ -1,10 +1,14 @@
 """The simulator's referee: watches the game, ends it, writes the result.
 
 Capture is announced by the robots themselves (the pursuer or evader that measures
-d <= r_s); the referee records who announced it and checks it against ground truth
-(``true_distance_m``). It announces, as ``world/0``, a time-out and, in an exploration-only
-game (``game.evader_policy = none``: no evader), the end of exploration once the team's map
-covers ``game.explore_target`` of the building (reason ``explored``).
+d <= r_s); the referee checks each announcement against ground truth: it ends the game only
+when the true distance between the pursuer named and the evader is within r_s +
+:data:`CAPTURE_TOLERANCE_M` at the announcement (``true_distance_m``). Any other announcement
+is recorded in ``false_captures`` and the game goes on (robots that believed it have
+stopped; the others play on). Only the referee ends a game otherwise: it announces, as
+``world/0``, a time-out and, in an exploration-only game (``game.evader_policy = none``: no
+evader), the end of exploration once the team's map covers ``game.explore_target`` of the
+building (reason ``explored``).
 
 It also scores the team's map against the world's true map (:mod:`sim_agent.world.coverage`):
 the explored fraction at the end and when sim time first reaches each of :data:`MARKS_S`.
@@ -31,6 +35,11 @@ from sim_agent.world.simulator import World
 REFEREE = RobotId(Role.WORLD, 0)
 MARKS_S = (30.0, 60.0, 120.0, 300.0)  # sim times of the explored_fraction_at snapshots (issue 12)
 EXPLORED = "explored"  # GameOver reason: an exploration-only game reached game.explore_target
+# The announcer judges positions up to one 100 ms step old (the pursuers' published poses,
+# the last camera frame): at 0.5 + 0.4 m/s a pursuer and the evader close 0.09 m in a step.
+# Ten honest lock-step games (seeds 0-9) ended at most 0.066 m beyond r_s.
+CAPTURE_TOLERANCE_M = 0.1
+MAX_FALSE_CAPTURES_LISTED = 100  # a flood of forged claims is counted, not listed without end
 
 
 @dataclass(slots=True)
@@ -75,6 +84,10 @@ class GameResult:
     evader_sensing: str = "laser"
     """What the evader played against: its own laser's tracks, or the team's shared states
     ("team", and always for the smart evader's worst case)."""
+    false_captures: list[dict[str, Any]] = field(default_factory=list)
+    """Capture announcements the truth did not support: {"t_s", "by" (the pursuer named),
+    "announced_by", "true_distance_m" (None: no such pursuer)}; the game went on after each.
+    At most :data:`MAX_FALSE_CAPTURES_LISTED` (``extra["false_captures_total"]`` counts all)."""
     version: str = agent.__version__
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -98,6 +111,9 @@ class Referee:
         self.map_name = map_name
         self.over: GameOver | None = None
         self.true_distance_m: float | None = None
+        self.false_captures: list[dict[str, Any]] = []
+        self.false_total = 0
+        self.ignored = 0  # robots' announcements of a time-out, abort or exploration: the referee's to make
         self.phases: dict[RobotId, str] = {}
         self.explore = exploration_only(config)
         starts = [(r.pose.x_m, r.pose.y_m) for r in world.robots.values()]
@@ -107,7 +123,8 @@ class Referee:
         self.explore_time_s: float | None = None
 
     def observe(self, msgs: list[Message]) -> None:
-        """Note robots' phases, the pursuers' maps and the first game-over announcement."""
+        """Note robots' phases, the pursuers' maps and the first true capture announced
+        (:meth:`_judge`)."""
         for m in msgs:
             if isinstance(m, RobotState):
                 self.phases[m.sender] = m.phase
@@ -115,8 +132,31 @@ class Referee:
                 if m.sender.role is Role.PURSUER:
                     self.coverage.update(m)
             elif isinstance(m, GameOver) and self.over is None:
-                self.over = m
-                self.true_distance_m = self._true_distance(m.captured_by)
+                self._judge(m)
+
+    def _judge(self, m: GameOver) -> None:
+        """A robot's game-over announcement against the truth now. A capture counts when the
+        pursuer it names is truly within r_s + :data:`CAPTURE_TOLERANCE_M` of the evader;
+        otherwise it is a false capture and the game goes on. The referee's own
+        announcements are made in :meth:`check` (one from ``world/*`` here is an echo or a
+        forgery), and robots do not end games for other reasons."""
+        if m.sender.role is Role.WORLD:
+            return
+        if m.reason != "capture":
+            self.ignored += 1
+            return
+        d = self._true_distance(m.captured_by)
+        if d is not None and d <= self.config.game.capture_radius_m + CAPTURE_TOLERANCE_M:
+            self.over, self.true_distance_m = m, d
+            return
+        self.false_total += 1
+        if len(self.false_captures) < MAX_FALSE_CAPTURES_LISTED:
+            self.false_captures.append({
+                "t_s": round(self.world.time_s, 3),
+                "by": str(m.captured_by) if m.captured_by is not None else None,
+                "announced_by": str(m.sender),
+                "true_distance_m": round(d, 4) if d is not None else None,
+            })
 
     def check(self) -> GameOver | None:
         """The world's own announcement after a world step, if any: exploration reached
@@ -139,7 +179,8 @@ class Referee:
         return None
 
     def _true_distance(self, rid: RobotId | None) -> float | None:
-        if rid is None or rid not in self.world.robots:
+        """The true distance (m) from pursuer ``rid`` to the evader (None: no such pursuer)."""
+        if rid is None or rid.role is not Role.PURSUER or rid not in self.world.robots:
             return None
         return self.world.evader_distances().get(rid)
 
@@ -176,4 +217,15 @@ class Referee:
             detector=self.config.sim.detector,
             tracking=self.config.game.tracking,
             evader_sensing="team" if g.evader_policy == "smart" else g.evader_sensing,
+            false_captures=list(self.false_captures),
+            extra=self._extra(),
         )
+
+    def _extra(self) -> dict[str, Any]:
+        """Counts the result reports only when they happened (honest games: none)."""
+        extra: dict[str, Any] = {}
+        if self.false_total > len(self.false_captures):
+            extra["false_captures_total"] = self.false_total
+        if self.ignored:
+            extra["ignored_announcements"] = self.ignored
+        return extra

@@ -103,3 +103,33 @@ def test_wrong_shapes_never_raise_anything_but_message_error(d: dict[str, object
     d.setdefault("game", "g1")
     with contextlib.suppress(MessageError):
         wire.decode(msgpack.packb(d), "g1")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("frame", "pursuer/1", "team frame"),
+        ("t", 1e12, "'t'"),
+        ("from", "pursuer/5000", "robot number"),
+        ("pose", [1e6, 0.0, 0.0], "pose"),
+        ("vel", [0.4, 100.0], "vel"),
+        ("target", [math.inf, 0.0], "target"),
+    ],
+)
+def test_values_no_robot_can_send_are_rejected(field: str, value: object, match: str) -> None:
+    """Well-typed values beyond the protocol's bounds (another frame, a stamp past the year
+    5000, a robot number no team has, a pose 1000 km away, a turn rate of 100 rad/s)."""
+    d = msgpack.unpackb(wire.encode(SAMPLES[0], "g1"))
+    d[field] = value
+    with pytest.raises(MessageError, match=match):
+        wire.decode(msgpack.packb(d), "g1")
+
+
+def test_bounds_let_every_honest_sample_through() -> None:
+    """The bounds are not tighter than what the agents send: every sample, and the extremes
+    the bounds allow (a full-turn camera at 100 m, a 1e4 m^2 variance), decode."""
+    edge = EvaderReport(P1, 0.0, Pose2(-1e5, 1e5, math.pi), (1e5, -1e5), (1e4, 0.0, 0.0, 1e4), 0.0,
+                        2 * math.pi, 100.0, None, 0.0, (20.0, 0.0))
+    for msg in [*SAMPLES, edge]:
+        assert wire.check_plausible(msg) is msg
+        assert wire.decode(wire.encode(msg, "g1"), "g1") == msg
