@@ -20,6 +20,7 @@ import threading
 from pathlib import Path
 
 import agent
+from agent import tools
 from agent.config import (
     EVADER_POLICIES,
     MAX_SIM_PEOPLE,
@@ -49,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=(
             "Zenoh flags follow the zenoh examples; Rerun flags follow the Rerun examples, except "
             "that connecting to a viewer is --connect-viewer (--connect is Zenoh's). "
-            "Exit codes: 0 capture or explored, 1 time-out, 2 error."
+            "Exit codes: 0 capture or explored, 1 time-out, 2 error.\n\n"
+            "Field kit subcommands (pe-agent NAME --help): certs, router, stop, teleop, emulate\n"
+            + tools.summary()
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -260,6 +263,9 @@ def _install_signal_handlers(stop: threading.Event) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in tools.SUBCOMMANDS:
+        return tools.run(argv[0], argv[1:])
     p = build_parser()
     args = p.parse_args(argv)
     _check_args(p, args)
