@@ -112,6 +112,8 @@ def fold_known(state: AgentState, now: float) -> AgentState:
     seeds = [(state.pose.x_m, state.pose.y_m), *((p.pose.x_m, p.pose.y_m) for p in state.peers.fresh
                                                 if p.sender.role is Role.PURSUER)]
     new = mapping.build(merged, ctx.config, seeds, now, sources, ctx.maps)
+    if new.cells.n_nodes == 0:  # a map that walls the team in (a bad or hostile one): keep the old
+        return replace(state, known=replace(old, built_s=now, sources=sources))
     belief = mapping.carry_belief(state.belief, old.cells, new.cells) if state.belief is not None else None
     decision = state.decision
     if decision is not None and not decision.tracking and decision.keys:

@@ -285,13 +285,13 @@ def test_any_accepted_message_folds_without_an_exception(msgs: list[Message], wh
         assert np.isclose(s.belief.p.sum(), 1.0)
 
 
-@pytest.mark.xfail(strict=True, raises=ZeroDivisionError,
-                   reason="a map rebuild with no reachable cell divides by zero (agent/core/mapping.py, "
-                          "agent/estimation/belief.py transfer); not the fold's to refuse yet")
 def test_a_map_walling_in_the_robot_is_survived() -> None:
     """A teammate's map, on the team lattice and of sane size, marking every cell round a
-    blank-map pursuer occupied: the rebuilt map has no free cell (known failure)."""
+    blank-map pursuer occupied: the rebuilt map has no free cell, so the agent keeps planning
+    on the structure it had (and does not rebuild on every tick)."""
     s = AGENTS["blank pursuer"]
     assert s.pose is not None
     wall = MapUpdate(P1, NOW_S, 0.05, -50.0, -50.0, np.full((2000, 2000), 20, dtype=np.int8))
-    step(s, Inputs(odometry=(_odo(NOW_S, s.pose.x_m, s.pose.y_m),), messages=(wall,)), NOW_S)
+    before = s.world
+    after, _ = step(s, Inputs(odometry=(_odo(NOW_S, s.pose.x_m, s.pose.y_m),), messages=(wall,)), NOW_S)
+    assert after.world.cells is before.cells and after.world.sources != before.sources
