@@ -163,6 +163,7 @@ def _tls_config(cert_dir: Path, listen: list[str], connect: list[str]) -> zenoh.
     return conf
 
 
+@pytest.mark.slow  # a few seconds: the fast tier stays under two minutes
 @pytest.mark.timeout(60)
 def test_stop_over_the_tls_config_with_certificates_from_certs(tmp_path: Path) -> None:
     """deploy/zenoh/peer-tls.json5 with `pe-agent certs` certificates: a robot listening on

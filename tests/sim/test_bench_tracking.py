@@ -143,6 +143,7 @@ ROW_FIELDS = (
 )
 
 
+@pytest.mark.slow  # a few seconds: the fast tier stays under two minutes
 def test_a_short_game_gives_a_full_row() -> None:
     cell = Cell("corridor", 5, "tracker")
     fold_tracks = agent.core.track.fold_tracks

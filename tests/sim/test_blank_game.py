@@ -16,6 +16,7 @@ from agent.types import Role
 from sim_agent.run.lockstep import LockstepGame
 
 
+@pytest.mark.slow  # a few seconds: the fast tier stays under two minutes
 def test_a_blank_map_game_captures_on_the_map_the_team_builds() -> None:
     """Lock-step, ground-truth poses: the pursuers hold no map but their own, plan on it and
     capture; the world scores the team map they built."""

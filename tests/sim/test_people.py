@@ -317,6 +317,7 @@ def test_people_out_of_range_is_a_parse_error(value: str, capsys: pytest.Capture
     assert "--people must be in 0..50" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a few seconds: the fast tier stays under two minutes
 def test_a_short_lockstep_game_with_people() -> None:
     """Five walkers in a 15 s lock-step game: it runs, no robot overlaps a person, and the
     result carries the people and their contact counts (and survives its JSON)."""

@@ -650,6 +650,7 @@ def test_bench_scores_true_and_false_positives() -> None:
     assert (half.visible, half.true_positive, half.false_positives) == (False, False, 0)
 
 
+@pytest.mark.slow  # a few seconds: the fast tier stays under two minutes
 def test_bench_game_mode_scores_every_frame_and_leaves_the_game_unchanged() -> None:
     """``bench_camera --games``: the timed, scoring detector does not change the game; every
     frame of both pursuers is scored, and the evader is seen in some of them."""

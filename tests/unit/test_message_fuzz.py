@@ -86,6 +86,7 @@ HEAD = {"v": PROTOCOL_VERSION, "game": GAME, "from": "pursuer/1", "t": 1.0}
     st.dictionaries(st.sampled_from(KEYS), VALUES, max_size=12),
     st.booleans(),
 )
+@pytest.mark.slow  # a few seconds: the fast tier stays under two minutes
 def test_random_structures_raise_only_message_error(kind: str, body: dict[str, Any], headed: bool) -> None:
     """A map of the message's keys holding anything; with ``headed`` a valid head first, so
     the body's validation is reached."""
@@ -271,6 +272,7 @@ MESSAGES = st.one_of(
 )
 
 
+@pytest.mark.slow  # a few seconds: the fast tier stays under two minutes
 @settings(max_examples=300, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(MESSAGES, min_size=1, max_size=4), st.sampled_from(sorted(AGENTS)))
 def test_any_accepted_message_folds_without_an_exception(msgs: list[Message], who: str) -> None:
