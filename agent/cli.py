@@ -32,6 +32,7 @@ from agent.config import (
     load_config,
 )
 from agent.errors import DriverError, MapFormatError
+from agent.transport.session import ZenohFlags
 from agent.types import RobotId, Role
 
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
@@ -152,33 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(camera, default: the path a robot runs) or from the world's detector model (oracle, "
         "for comparisons)",
     )
-    g = p.add_argument_group("Zenoh (as in the zenoh examples)")
-    g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
-    g.add_argument(
-        "-e",
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="endpoint to connect to, e.g. tcp/10.0.0.11:7447 (repeatable)",
-    )
-    g.add_argument(
-        "-l",
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)",
-    )
-    g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
-    g.add_argument(
-        "--cfg",
-        action="append",
-        default=[],
-        metavar="KEY:VALUE",
-        help="any Zenoh config path with a JSON5 value, e.g. transport/link/tx/lease:2000",
-    )
-    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file to start from")
+    ZenohFlags.add_arguments(p.add_argument_group("Zenoh (as in the zenoh examples)"))
     g = p.add_argument_group("Rerun viewer (as in the Rerun examples)")
     g.add_argument("--spawn", action="store_true", help="start a Rerun viewer and stream to it")
     g.add_argument(

@@ -181,16 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="a robot's TOML config: its [game] game_id and [zenoh] table")
     p.add_argument("--wait", type=float, default=3.0, metavar="S",
                    help="resend and wait for confirmations this long (default 3 s)")
-    g = p.add_argument_group("Zenoh (as in pe-agent)")
-    g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
-    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/10.0.0.10:7447 (repeatable)")
-    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable)")
-    g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
-    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
-                   help="any Zenoh config path with a JSON5 value")
-    g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file to start from")
+    ZenohFlags.add_arguments(p.add_argument_group("Zenoh (as in pe-agent)"))
     return p
 
 

@@ -12,9 +12,10 @@ import argparse
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import zenoh
+if TYPE_CHECKING:  # zenoh loads in about 0.2 s: the CLI's parser (add_arguments) must not wait for it
+    import zenoh
 
 
 def make_zenoh_config(
@@ -32,6 +33,8 @@ def make_zenoh_config(
     ``table`` is the ``[zenoh]`` TOML table (config path -> JSON value); ``cfg`` items are
     ``KEY:VALUE`` strings with a JSON5 value, applied last.
     """
+    import zenoh
+
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     for key, value in (table or {}).items():
         conf.insert_json5(key, json.dumps(value))
@@ -62,6 +65,20 @@ class ZenohFlags:
     cfg: tuple[str, ...] = ()
     config_file: str | None = None
 
+    @staticmethod
+    def add_arguments(g: argparse._ActionsContainer) -> None:
+        """The Zenoh flags (as in the zenoh examples) on a parser or argument group; read them
+        back with :meth:`from_args`."""
+        g.add_argument("-m", "--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
+        g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                       help="endpoint to connect to, e.g. tcp/10.0.0.11:7447 (repeatable)")
+        g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                       help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+        g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast discovery")
+        g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                       help="any Zenoh config path with a JSON5 value, e.g. transport/link/tx/lease:2000")
+        g.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file to start from")
+
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ZenohFlags:
         """The flags as ``pe-agent``'s parser left them."""
@@ -91,4 +108,6 @@ def open_session(table: dict[str, Any] | None, flags: ZenohFlags | argparse.Name
     """Open a Zenoh session from the ``[zenoh]`` table and the command line's flags."""
     if isinstance(flags, argparse.Namespace):
         flags = ZenohFlags.from_args(flags)
+    import zenoh
+
     return zenoh.open(flags.config(table))
