@@ -57,3 +57,31 @@ def raycast_walls(walls: NDArray[np.float64], pose: tuple[float, float, float], 
         r = np.where(hit, r + sigma * rng.standard_normal(beams), r)
     flags = np.where(hit, BeamFlag.OK, BeamFlag.NO_RETURN).astype(np.uint8)
     return LaserScan(0.0, -fov / 2, step, r, max_range, flags), np.where(hit, which, -1)
+
+
+def raycast_discs(walls: NDArray[np.float64], discs: list[tuple[float, float, float]],
+                  pose: tuple[float, float, float], *, beams: int = 361, max_range: float = 30.0
+                  ) -> tuple[LaserScan, NDArray[np.float64]]:
+    """A noiseless 180° scan of wall segments and discs (x, y, radius) from ``pose``, and its
+    ranges with ``inf`` where a beam hits nothing (for the caller's noise and flags)."""
+    scan, _ = raycast_walls(walls, pose, beams=beams, max_range=max_range)
+    ang = pose[2] + scan.bearings_rad
+    d = np.column_stack((np.cos(ang), np.sin(ang)))
+    r = np.where(np.asarray(scan.flags) == BeamFlag.OK, scan.ranges_m, np.inf)
+    for cx, cy, rad in discs:
+        q = np.array([cx - pose[0], cy - pose[1]])
+        along = d @ q
+        perp2 = q @ q - along**2
+        t = along - np.sqrt(np.maximum(rad * rad - perp2, 0.0))
+        r = np.where((perp2 <= rad * rad) & (t > 0.0), np.minimum(r, t), r)
+    return scan, r
+
+
+def disc_ahead(stamp_s: float, range_m: float, radius_m: float = 0.22) -> LaserScan:
+    """A 181-beam 180° scan that sees one disc centred ``range_m`` straight ahead and nothing
+    else within its 8 m range."""
+    b = np.linspace(-math.pi / 2, math.pi / 2, 181)
+    along, perp = range_m * np.cos(b), range_m * np.sin(b)
+    inside = (np.abs(perp) < radius_m) & (along > 0)
+    r = np.where(inside, along - np.sqrt(np.maximum(radius_m**2 - perp**2, 0.0)), 8.0)
+    return LaserScan(stamp_s, -math.pi / 2, math.pi / 180, r, 8.0, np.where(inside, 0, 1).astype(np.uint8))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import math
 
-import numpy as np
 import pytest
 
 from agent.config import load_config, with_overrides
@@ -14,8 +13,9 @@ from agent.core.state import Inputs, build_context, initial_state
 from agent.core.step import step
 from agent.maps.loader import load_map
 from agent.protocol.messages import EvaderReport, GameOver, RobotState
-from agent.types import Detection, DetectionSet, LaserScan, Odometry, Pose2, RobotId, Role
+from agent.types import Detection, DetectionSet, Odometry, Pose2, RobotId, Role
 from agent.viz.events import VizGrid, VizPoints
+from tests.worlds import disc_ahead
 
 P1, P2, E0 = RobotId(Role.PURSUER, 1), RobotId(Role.PURSUER, 2), RobotId(Role.EVADER, 0)
 CFG = load_config(None)
@@ -64,16 +64,6 @@ def test_pursuer_announces_capture_within_r_s() -> None:
     assert out.command == (0.0, 0.0) and s.phase == "stopped"
 
 
-def _disc_scan(t: float, range_m: float, radius_m: float = 0.22) -> LaserScan:
-    """A 181-beam scan that sees only a disc straight ahead (nothing else within range)."""
-    b = np.linspace(-math.pi / 2, math.pi / 2, 181)
-    along, perp = range_m * np.cos(b), range_m * np.sin(b)
-    inside = (np.abs(perp) < radius_m) & (along > 0)
-    hit = along - np.sqrt(np.maximum(radius_m**2 - perp**2, 0.0))
-    r = np.where(inside, hit, 8.0)
-    return LaserScan(t, -math.pi / 2, math.pi / 180, r, 8.0, np.where(inside, 0, 1).astype(np.uint8))
-
-
 def test_pursuer_announces_capture_on_the_tracked_evader() -> None:
     """With the tracker (the default), a marker sighting alone is not yet the evader: the body
     the laser sees 0.7 m ahead is confirmed over a few scans, the marker makes it the evader,
@@ -84,7 +74,7 @@ def test_pursuer_announces_capture_on_the_tracked_evader() -> None:
     for k in range(1, 8):
         t = round(0.2 * k, 3)
         det = DetectionSet(t, (Detection(0.0, 0.7),))
-        s, out = step(s, Inputs((odo(t, 2.0, 7.0),), (_disc_scan(t, 0.7),), detections=(det,)), t)
+        s, out = step(s, Inputs((odo(t, 2.0, 7.0),), (disc_ahead(t, 0.7),), detections=(det,)), t)
         drawn += [v for v in out.viz if isinstance(v, VizPoints) and v.path.endswith("tracks/evader")]
         over = [m for m in out.publish if isinstance(m, GameOver)]
         if over:

@@ -21,23 +21,14 @@ from agent.estimation.tracking.moving import (
 from agent.estimation.tracking.tracks import MeasurementKind
 from agent.maps.grid import OCCUPIED, OccupancyGrid, rasterize_segments
 from agent.types import BeamFlag, Detection, LaserScan, Pose2
-from tests.worlds import ROOM, raycast_walls
+from tests.worlds import ROOM, raycast_discs
 
 
 def scan_world(walls: NDArray[np.float64], discs: list[tuple[float, float, float]],
                pose: tuple[float, float, float], *, sigma: float = 0.0, seed: int = 0,
                beams: int = 361, stamp_s: float = 0.0) -> LaserScan:
     """A 180° scan of wall segments and discs (x, y, radius) from ``pose``."""
-    scan, _ = raycast_walls(walls, pose, beams=beams, max_range=30.0)
-    ang = pose[2] + scan.bearings_rad
-    d = np.column_stack((np.cos(ang), np.sin(ang)))
-    r = np.where(np.asarray(scan.flags) == BeamFlag.OK, scan.ranges_m, np.inf)
-    for cx, cy, rad in discs:
-        q = np.array([cx - pose[0], cy - pose[1]])
-        along = d @ q
-        perp2 = q @ q - along**2
-        t = along - np.sqrt(np.maximum(rad * rad - perp2, 0.0))
-        r = np.where((perp2 <= rad * rad) & (t > 0.0), np.minimum(r, t), r)
+    scan, r = raycast_discs(walls, discs, pose, beams=beams)
     hit = np.isfinite(r)
     if sigma > 0.0:
         r = np.where(hit, r + sigma * np.random.default_rng(seed).standard_normal(len(r)), r)

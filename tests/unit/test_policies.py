@@ -17,7 +17,8 @@ from agent.estimation import belief as bel
 from agent.maps.grid import OCCUPIED, OccupancyGrid
 from agent.maps.planning import build_planning_grid
 from agent.protocol.messages import RobotState
-from agent.types import LaserScan, Odometry, Pose2, RobotId, Role
+from agent.types import Odometry, Pose2, RobotId, Role
+from tests.worlds import disc_ahead
 
 P1, P2, P3 = (RobotId(Role.PURSUER, i) for i in (1, 2, 3))
 E0 = RobotId(Role.EVADER, 0)
@@ -359,15 +360,6 @@ def test_the_hiding_prior_is_computed_once_per_belief_grid() -> None:
     assert other.hiding == pytest.approx(first.hiding)  # same origins, same building
 
 
-def _body_ahead(t: float, range_m: float, radius_m: float = 0.22) -> LaserScan:
-    """A 181-beam scan that sees one disc straight ahead and nothing else within range."""
-    b = np.linspace(-math.pi / 2, math.pi / 2, 181)
-    along, perp = range_m * np.cos(b), range_m * np.sin(b)
-    inside = (np.abs(perp) < radius_m) & (along > 0)
-    r = np.where(inside, along - np.sqrt(np.maximum(radius_m**2 - perp**2, 0.0)), 8.0)
-    return LaserScan(t, -math.pi / 2, math.pi / 180, r, 8.0, np.where(inside, 0, 1).astype(np.uint8))
-
-
 def test_laser_sensing_evader_flees_what_its_laser_tracks_not_the_team_bus() -> None:
     """The default evader senses for itself: a pursuer's shared state 2 m away says nothing to
     it, but a body its laser tracks coming at it inside the danger distance makes it flee."""
@@ -377,6 +369,6 @@ def test_laser_sensing_evader_flees_what_its_laser_tracks_not_the_team_bus() -> 
     assert s.phase == "hide"  # the bus is not its sensor
     for k in range(1, 8):  # a body 3.5 m ahead closing at 0.5 m/s, seen at 5 Hz
         t = round(0.1 + 0.2 * k, 3)
-        s, _ = step(s, Inputs(odometry=(odo(t, 20.0, 11.0),), scans=(_body_ahead(t, 3.5 - 0.1 * k),)), t)
+        s, _ = step(s, Inputs(odometry=(odo(t, 20.0, 11.0),), scans=(disc_ahead(t, 3.5 - 0.1 * k),)), t)
     assert s.tracks.confirmed and s.phase == "flee"
     assert s.nav.goal is not None and s.nav.goal[0] < 20.0  # away from the body at x ~ 22.8

@@ -29,7 +29,7 @@ from agent.estimation.tracking.update import jpda_update
 from agent.estimation.tracking.views import CameraView, LaserView, laser_view
 from agent.maps.grid import OCCUPIED, OccupancyGrid, rasterize_segments
 from agent.types import BeamFlag, LaserScan, Pose2
-from tests.worlds import raycast_walls
+from tests.worlds import raycast_discs
 
 CFG = TrackerConfig()
 DT = 0.2  # a SICK scan every 0.2 s
@@ -51,16 +51,7 @@ def hall_map(res: float = 0.05) -> OccupancyGrid:
 def scan_world(discs: list[tuple[float, float, float]], pose: tuple[float, float, float],
                stamp_s: float, rng: np.random.Generator) -> LaserScan:
     """A 180° SICK-like scan (1 cm noise) of the hall and discs (x, y, radius)."""
-    scan, _ = raycast_walls(HALL, pose, beams=361, max_range=30.0)
-    ang = pose[2] + scan.bearings_rad
-    d = np.column_stack((np.cos(ang), np.sin(ang)))
-    r = np.where(np.asarray(scan.flags) == BeamFlag.OK, scan.ranges_m, np.inf)
-    for cx, cy, rad in discs:
-        q = np.array([cx - pose[0], cy - pose[1]])
-        along = d @ q
-        perp2 = q @ q - along**2
-        t = along - np.sqrt(np.maximum(rad * rad - perp2, 0.0))
-        r = np.where((perp2 <= rad * rad) & (t > 0.0), np.minimum(r, t), r)
+    scan, r = raycast_discs(HALL, discs, pose)
     hit = np.isfinite(r)
     r = np.where(hit, r + 0.01 * rng.standard_normal(len(r)), 30.0)
     flags = np.where(hit, BeamFlag.OK, BeamFlag.NO_RETURN).astype(np.uint8)
