@@ -90,8 +90,15 @@ def test_certs_carry_the_endpoint_names_and_verify_against_the_team_ca(tmp_path:
 
     out = tmp_path / "tls"
     code = cli_main(
-        ["certs", "--out", str(out), "--robots", "pursuer1,pursuer2,evader0",
-         "--hosts", "pursuer1=10.0.0.11,pursuer1=p1.lab,pursuer2=10.0.0.12"]
+        [
+            "certs",
+            "--out",
+            str(out),
+            "--robots",
+            "pursuer1,pursuer2,evader0",
+            "--hosts",
+            "pursuer1=10.0.0.11,pursuer1=p1.lab,pursuer2=10.0.0.12",
+        ]
     )
     assert code == 0
     expect = {
@@ -153,9 +160,13 @@ def test_every_zenoh_config_in_deploy_loads() -> None:
 
 def _tls_config(cert_dir: Path, listen: list[str], connect: list[str]) -> zenoh.Config:
     conf = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "peer-tls.json5"))
-    files = {"root_ca_certificate": "ca.pem", "listen_private_key": "robot.key",
-             "listen_certificate": "robot.pem", "connect_private_key": "robot.key",
-             "connect_certificate": "robot.pem"}
+    files = {
+        "root_ca_certificate": "ca.pem",
+        "listen_private_key": "robot.key",
+        "listen_certificate": "robot.pem",
+        "connect_private_key": "robot.key",
+        "connect_certificate": "robot.pem",
+    }
     for key, name in files.items():
         conf.insert_json5(f"transport/link/tls/{key}", json.dumps(str(cert_dir / name)))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
@@ -171,8 +182,12 @@ def test_stop_over_the_tls_config_with_certificates_from_certs(tmp_path: Path) -
     the address dialled is refused (no message crosses)."""
     pytest.importorskip("cryptography")
     out = tmp_path / "tls"
-    assert certs.main(["--out", str(out), "--robots", "pursuer1,operator,evader0",
-                       "--hosts", "pursuer1=127.0.0.1"]) == 0
+    assert (
+        certs.main(
+            ["--out", str(out), "--robots", "pursuer1,operator,evader0", "--hosts", "pursuer1=127.0.0.1"]
+        )
+        == 0
+    )
     port = free_port()
     robot = zenoh.open(_tls_config(out / "pursuer1", [f"tls/127.0.0.1:{port}"], []))
     operator = zenoh.open(_tls_config(out / "operator", [], [f"tls/127.0.0.1:{port}"]))
@@ -252,8 +267,10 @@ def test_stop_reaches_every_agent_and_each_confirms(capsys: pytest.CaptureFixtur
     done = threading.Event()
     heard: dict[RobotId, list[GameOver]] = {P2: [], E0: []}
     clock0 = {P2: 0.0, E0: 5000.0}
-    threads = [threading.Thread(target=_answer_stops, args=(b, b.me, heard[b.me], done, clock0[b.me]),
-                                daemon=True) for b in buses]
+    threads = [
+        threading.Thread(target=_answer_stops, args=(b, b.me, heard[b.me], done, clock0[b.me]), daemon=True)
+        for b in buses
+    ]
     for th in threads:
         th.start()
     try:
@@ -290,9 +307,28 @@ def test_stop_halts_a_robot_mode_agent_on_the_emulated_robot(tmp_path: Path) -> 
     ep = f"tcp/127.0.0.1:{free_port()}"
     log = (tmp_path / "agent.log").open("w")
     agent = subprocess.Popen(
-        [sys.executable, "-m", "agent.cli", "--role", "pursuer", "--id", "1", "--base", url,
-         "--laser", "mobilesim", "--game", "fkstop", "--no-multicast-scouting", "--listen", ep],
-        cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"}, stderr=log, text=True,
+        [
+            sys.executable,
+            "-m",
+            "agent.cli",
+            "--role",
+            "pursuer",
+            "--id",
+            "1",
+            "--base",
+            url,
+            "--laser",
+            "mobilesim",
+            "--game",
+            "fkstop",
+            "--no-multicast-scouting",
+            "--listen",
+            ep,
+        ],
+        cwd=REPO,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stderr=log,
+        text=True,
     )
     body = emu.world.robots[P1]
     try:
@@ -354,7 +390,8 @@ def test_router_routes_between_two_clients(capsys: pytest.CaptureFixture[str]) -
     clients: list[zenoh.Session] = []
     try:
         deadline = time.monotonic() + 10
-        while "serving" not in (text := capsys.readouterr().out) and time.monotonic() < deadline:
+        text = ""  # accumulated: each readouterr() returns only what came since the last one
+        while "serving" not in (text := text + capsys.readouterr().out) and time.monotonic() < deadline:
             time.sleep(0.05)
         conf = [make_zenoh_config(mode="client", connect=[ep], no_multicast_scouting=True) for _ in range(2)]
         clients = [zenoh.open(c) for c in conf]
@@ -434,8 +471,9 @@ class _FakeBase:
 class _FakeLaser:
     def __init__(self, wall_m: float, stamp_s: float) -> None:
         n = 181
-        self.scan = LaserScan(stamp_s, -math.pi / 2, math.pi / (n - 1), np.full(n, wall_m), 8.0,
-                              np.zeros(n, dtype=np.uint8))
+        self.scan = LaserScan(
+            stamp_s, -math.pi / 2, math.pi / (n - 1), np.full(n, wall_m), 8.0, np.zeros(n, dtype=np.uint8)
+        )
         self.fault: str | None = None
 
     def poll(self) -> list[LaserScan]:
@@ -487,7 +525,11 @@ def test_teleop_in_a_terminal_drives_the_emulated_robot() -> None:
     master, slave = os.openpty()
     proc = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "teleop", "--base", url, "--laser", "mobilesim"],
-        stdin=slave, stdout=slave, stderr=slave, cwd=REPO, env={**os.environ, "TERM": "xterm"},
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        cwd=REPO,
+        env={**os.environ, "TERM": "xterm"},
         start_new_session=True,
     )
     os.close(slave)
@@ -551,7 +593,10 @@ def test_emulate_serves_a_p2os_robot_and_a_sick_lms_to_the_real_drivers() -> Non
 
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_agent.emulate", "--p2os", "tcp:0", "--sick", "tcp:0"],
-        stdout=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     try:
         urls: dict[str, str] = {}
@@ -644,7 +689,8 @@ def test_robot_configs_and_systemd_units_fit_together() -> None:
     assert load_config(DEPLOY / "pursuer1.toml").game.game_id == evader.game.game_id
     unit = (DEPLOY / "pe-agent@.service").read_text()
     env = dict(
-        line.split("=", 1) for line in (DEPLOY / "pe-agent.env").read_text().splitlines()
+        line.split("=", 1)
+        for line in (DEPLOY / "pe-agent.env").read_text().splitlines()
         if line.strip() and not line.startswith("#")
     )
     assert "EnvironmentFile=/etc/pe-agent/pe-agent.env" in unit
