@@ -128,10 +128,12 @@ def integrate_scan(grid: LogOddsGrid, scan: LaserScan, pose: Pose2, config: Grid
     ok = (hc[:, 0] >= 0) & (hc[:, 1] >= 0) & (hc[:, 0] < swept.shape[1]) & (hc[:, 1] < swept.shape[0])
     hc = hc[ok]
     swept[hc[:, 1], hc[:, 0]] = 2
+    # the whole grid is copied: the agent's step reads the map as it was before this scan
+    # (agent.core.step's before_map), so the old value must not change under it
     data = grid.logodds.copy()
     win = data[lo[1]:hi[1], lo[0]:hi[0]]
-    win[swept == 1] += config.l_free
-    win[swept == 2] += config.l_hit
+    step = np.array([0.0, config.l_free, config.l_hit], dtype=np.float32)  # by swept code
+    win += step[swept]
     np.clip(win, config.l_min, config.l_max, out=win)
     data.flags.writeable = False
     return LogOddsGrid(data, res, grid.origin_x_m, grid.origin_y_m)

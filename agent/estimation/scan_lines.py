@@ -119,12 +119,19 @@ def fit_line_tls(pts: NDArray[np.float64], sigma_floor_m: float) -> _Fit:
 
 @dataclass(frozen=True, slots=True)
 class _Scan:
-    """Points (N, 2) of one scan in beam order, with their range, bearing and the beam step."""
+    """Points (N, 2) of one scan in beam order, with their range, bearing, the beam step and
+    the expected point spacing of each (computed once per scan)."""
 
     pts: NDArray[np.float64]
     r: NDArray[np.float64]
     bearing: NDArray[np.float64]
     dphi: float
+    gap_base: NDArray[np.float64]  # gap_factor * dphi * r per point: the gap before incidence
+
+    @staticmethod
+    def of(pts: NDArray[np.float64], dphi: float, config: LineConfig) -> _Scan:
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        return _Scan(pts, r, np.arctan2(pts[:, 1], pts[:, 0]), dphi, config.gap_factor * dphi * r)
 
 
 def _split_runs(scan: _Scan, idx: NDArray[np.intp], alpha: float, config: LineConfig
@@ -133,17 +140,20 @@ def _split_runs(scan: _Scan, idx: NDArray[np.intp], alpha: float, config: LineCo
     a few expected spacings r·dphi/|cos(incidence)|, clipped to [min_gap, max_gap]; keep
     only the runs that could be a line (``min_points`` points spanning ``min_length_m``),
     decided for all runs at once: most runs of a Hough candidate are short fragments."""
-    if len(idx) < config.min_points:
+    n = len(idx)
+    if n < config.min_points:
         return []
     p = scan.pts[idx]
     d = p[1:] - p[:-1]
     head = idx[:-1]
     incid = np.maximum(np.abs(np.cos(scan.bearing[head] - alpha)), 0.2)
-    limit = np.minimum(np.maximum(config.gap_factor * scan.dphi * scan.r[head] / incid,
-                                  config.min_gap_m), config.max_gap_m)
+    limit = np.minimum(np.maximum(scan.gap_base[head] / incid, config.min_gap_m), config.max_gap_m)
     cut = np.flatnonzero(d[:, 0] ** 2 + d[:, 1] ** 2 > limit**2) + 1
+    if len(cut) == 0:  # one run (common in refits): no bookkeeping arrays
+        dx, dy = p[-1] - p[0]
+        return [idx] if math.hypot(dx, dy) >= config.min_length_m else []
     start = np.concatenate(([0], cut))
-    stop = np.concatenate((cut, [len(idx)]))
+    stop = np.concatenate((cut, [n]))
     span = p[stop - 1] - p[start]
     ok = ((stop - start >= config.min_points)
           & (np.hypot(span[:, 0], span[:, 1]) >= config.min_length_m))
@@ -165,8 +175,7 @@ def extract_lines(scan: LaserScan, config: LineConfig | None = None,
     )
     if peaks is None:
         return LineSet.empty()
-    sc = _Scan(pts, np.hypot(pts[:, 0], pts[:, 1]), np.arctan2(pts[:, 1], pts[:, 0]),
-               abs(scan.angle_increment_rad))
+    sc = _Scan.of(pts, abs(scan.angle_increment_rad), cfg)
     cand = peaks.reshape(-1, 3)[:, 1:]
     dist = np.abs(
         pts[None, :, 0] * np.cos(cand[:, 1:2]) + pts[None, :, 1] * np.sin(cand[:, 1:2])

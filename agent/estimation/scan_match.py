@@ -89,7 +89,8 @@ def register_scans(
     if len(ref.points) < config.min_pairs or len(points) < config.min_pairs:
         return init, None
     points = points[:: max(1, len(points) // config.max_points)]
-    tree = cKDTree(ref.points)
+    tree = cKDTree(ref.points, balanced_tree=False)  # the exact same pairs, built faster
+    n_ref = len(ref.points)
     prior_info = np.linalg.inv(prior_cov)
     x = init.astype(np.float64).copy()
     w_sig = 1.0 / config.sigma_m**2
@@ -98,14 +99,20 @@ def register_scans(
         pair_m = config.start_pair_m + (config.end_pair_m - config.start_pair_m) * frac
         c, s = math.cos(x[2]), math.sin(x[2])
         q = points @ np.array([[c, s], [-s, c]]) + x[:2]
-        dist, j = tree.query(q, distance_upper_bound=pair_m)
-        ok = np.isfinite(dist)
-        if np.count_nonzero(ok) < config.min_pairs:
+        _, j = tree.query(q, distance_upper_bound=pair_m)
+        ok = j < n_ref  # a point with no neighbour within pair_m gets index n_ref
+        pj = j[ok]
+        if len(pj) < config.min_pairs:
             return init, None
-        n, p, qq = ref.normals[j[ok]], ref.points[j[ok]], q[ok]
-        r = np.einsum("ij,ij->i", n, qq - p)
-        dq = np.column_stack((-(qq[:, 1] - x[1]), qq[:, 0] - x[0]))  # d q / d theta
-        jac = np.column_stack((n, np.einsum("ij,ij->i", n, dq)))
+        qq = q[ok]
+        n = ref.normals[pj]
+        r = np.einsum("ij,ij->i", n, qq - ref.points[pj])
+        dq = np.empty_like(qq)  # d q / d theta
+        dq[:, 0] = -(qq[:, 1] - x[1])
+        dq[:, 1] = qq[:, 0] - x[0]
+        jac = np.empty((len(pj), 3))
+        jac[:, :2] = n
+        jac[:, 2] = np.einsum("ij,ij->i", n, dq)
         a = np.abs(r)
         w = np.where(a <= config.huber_m, 1.0, config.huber_m / np.maximum(a, 1e-12)) * w_sig
         dx = x - init

@@ -132,8 +132,7 @@ def test_split_runs_keeps_exactly_the_runs_a_plain_loop_keeps(seed: int) -> None
     scan = raycast(walls, (0.0, 0.0, math.pi / 2), sigma=0.005, rng=rng)
     cfg = LineConfig()
     pts = scan_points(scan, cfg)
-    sc = _Scan(pts, np.hypot(pts[:, 0], pts[:, 1]), np.arctan2(pts[:, 1], pts[:, 0]),
-               abs(scan.angle_increment_rad))
+    sc = _Scan.of(pts, abs(scan.angle_increment_rad), cfg)
     idx = np.flatnonzero(rng.random(len(pts)) < 0.8)  # support with holes, as claimed points
     alpha = float(rng.uniform(-math.pi, math.pi))
     got = [run.tolist() for run in _split_runs(sc, idx, alpha, cfg)]
