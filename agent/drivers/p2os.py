@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import signal
+import struct
 import threading
 import time
 from collections import deque
@@ -26,10 +27,30 @@ import numpy as np
 from agent.drivers.p2os_link import ZERO_VELOCITY, P2osConfig, P2osConnection
 from agent.types import BeamFlag, LaserScan, Odometry, Pose2, readonly
 from agent.wire.mobilesim import decode_sim_laser, decode_simstat
-from agent.wire.p2os import SIP_TYPES, Cmd, PacketType, RobotIdentity, command, vel2, wheel_units
+from agent.wire.p2os import (
+    ARG_INT,
+    SIP_TYPES,
+    Cmd,
+    PacketType,
+    RobotIdentity,
+    build_packet,
+    command,
+    vel2,
+    wheel_units,
+)
 from agent.wire.p2os_sip import Sip, SipOdometry, decode_sip
 
 log = logging.getLogger(__name__)
+
+
+def sim_set_pose_packet(pose: Pose2) -> bytes:
+    """MobileSim's SIM_SET_POSE (224) for a true pose in the simulator's world frame: the type
+    byte 0x3B, then x and y in mm and the heading in whole degrees as int32 little-endian (two's
+    complement, unlike the 16-bit sign-and-magnitude ints of other commands)."""
+    th_deg = round(math.degrees(math.remainder(pose.theta_rad, math.tau)))
+    body = struct.pack("<iii", round(pose.x_m * 1000.0), round(pose.y_m * 1000.0), th_deg)
+    return build_packet(bytes((Cmd.SIM_SET_POSE, ARG_INT)) + body)
+
 
 def _clamp(value: float, limit: float) -> float:
     if not math.isfinite(value):
@@ -150,6 +171,11 @@ class P2osBase:
             self._pending = False
             self._last_vel_tx_s = self._conn.now()
         self._conn.send(command(Cmd.E_STOP))
+
+    def sim_set_pose(self, pose: Pose2) -> bool:
+        """Teleport the simulated robot to ``pose`` (world frame; MobileSim only: odometry is
+        unchanged, a real robot ignores it). True if the packet went out."""
+        return self._conn.send(sim_set_pose_packet(pose))
 
     def truth(self) -> Pose2 | None:
         """The simulator's latest ground-truth pose (needs SIMSTAT: ``sim_truth`` or a request)."""

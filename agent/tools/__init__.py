@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "stop": ("agent.tools.stop", "stop every robot of a game at once (GameOver abort)"),
     "teleop": ("agent.tools.teleop", "drive one robot from the keyboard, through the safety gate"),
     "emulate": ("sim_agent.emulate", "serve a simulated P2OS robot and SICK LMS on TCP ports"),
+    "team": ("agent.tools.team", "play a whole game on one MobileSim world, one agent per robot"),
 }
 """Subcommand -> (module with ``main(argv) -> int``, one-line summary)."""
 

@@ -13,8 +13,11 @@ the simulated laser (0x60/0x61 packets after the SIP) and SIMSTAT ground truth (
 Unlike MobileSim, and like real P2OS firmware, the 2 s watchdog is enforced: a silent client
 gets its robot stopped. Differences from MobileSim worth knowing: heading is not quantised to
 whole degrees, SIPs are typed 0x33 while moving (as a real P2OS does), there is no sonar
-(count 0), and SIM_SET_POSE / SIM_RESET are ignored (the port offers no teleport). TTY2 bytes
-can be answered by an optional AUX1 device function (a PTZ camera fake), returned by GETAUX.
+(count 0). SIM_SET_POSE teleports the true pose as MobileSim does (odometry unchanged, the
+next 0x61 laser packet flags "moved") when the robot's port can teleport
+(:class:`~sim_agent.emulators.robot_port.TeleportPort`; otherwise it is ignored); SIM_RESET is
+ignored. TTY2 bytes can be answered by an optional AUX1 device function (a PTZ camera fake),
+returned by GETAUX.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import math
 import os
 import select
 import socket
+import struct
 import threading
 import time
 import tty
@@ -48,7 +52,7 @@ from sim_agent.emulators.p2os_robot_side import (
     encode_sync2,
     vel2_units,
 )
-from sim_agent.emulators.robot_port import SimRobotPort
+from sim_agent.emulators.robot_port import SimRobotPort, TeleportPort
 
 log = logging.getLogger(__name__)
 
@@ -178,6 +182,10 @@ class P2osEmulator:
         self._commands: Counter[int] = Counter()
         self._recent: deque[tuple[float, Command]] = deque(maxlen=64)
         self._muted = False
+        self._moved = False
+        """Teleported since the last laser packet (MobileSim keeps it with the robot, not the
+        session: the first packet of the next client still says so)."""
+        self.teleports = 0
 
     # -- lifecycle ----------------------------------------------------------------------------
 
@@ -471,6 +479,8 @@ class P2osEmulator:
         elif n == Cmd.SIM_STAT and value is not None:
             s.simstat_mode = 2 if value == 2 else 0
             s.simstat_once = value == 1
+        elif n == Cmd.SIM_SET_POSE:
+            self._teleport(cmd.raw)
         elif n == Cmd.DIGOUT and value is not None:
             mask, bits = (value >> 8) & 0xFF, value & 0xFF
             s.digout = (s.digout & ~mask & 0xFF) | (bits & mask)
@@ -501,6 +511,16 @@ class P2osEmulator:
         self._send(build_packet(self._identity))
         self._s = _Session(phase=3, last_rx_s=now, origin=self._robot.latest_odometry().pose)
         self._sessions += 1
+
+    def _teleport(self, raw: bytes) -> None:
+        """SIM_SET_POSE: type byte, then int32 x mm, y mm, heading deg (little-endian)."""
+        if len(raw) < 13 or not isinstance(self._robot, TeleportPort):
+            log.debug("P2OS emulator ignores SIM_SET_POSE (%d bytes)", len(raw))
+            return
+        x_mm, y_mm, th_deg = struct.unpack_from("<iii", raw, 1)
+        self._robot.teleport(Pose2(x_mm / 1000.0, y_mm / 1000.0, math.radians(th_deg)))
+        self._moved = True
+        self.teleports += 1
 
     def _set_motion(self, v_mps: float, w_radps: float, *, force: bool = False) -> None:
         """Apply a motion command unless the motors are off or an ESTOP is still braking."""
@@ -549,14 +569,15 @@ class P2osEmulator:
                     round(rel.y_m * 1000.0),
                     round(math.degrees(rel.theta_rad)),
                 )
-                out += [
-                    build_packet(p)
-                    for p in encode_sim_laser(
-                        laser_ranges_mm(scan, s.laser_start_deg, s.laser_end_deg, s.laser_res_deg),
-                        extended=s.laser_mode == 2,
-                        pose_mm_deg=pose,
-                    )
-                ]
+                payloads = encode_sim_laser(
+                    laser_ranges_mm(scan, s.laser_start_deg, s.laser_end_deg, s.laser_res_deg),
+                    extended=s.laser_mode == 2,
+                    pose_mm_deg=pose,
+                )
+                if self._moved and s.laser_mode == 2:  # the first packet after a teleport says so
+                    payloads[0] = payloads[0][:-1] + b"\x01"
+                self._moved = False
+                out += [build_packet(p) for p in payloads]
         if s.simstat_mode == 2 or s.simstat_once:
             s.simstat_once = False
             stat = simstat_reading(self._robot.truth(), self._period_s, now, s.last_cycle_s)

@@ -8,7 +8,7 @@ thread-safe, because emulators serve sockets from their own threads.
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from agent.types import LaserScan, Odometry, Pose2
 
@@ -35,3 +35,12 @@ class SimRobotPort(Protocol):
     def truth(self) -> Pose2:
         """Ground-truth pose in the world frame (MobileSim's SIM_STAT)."""
         ...
+
+
+@runtime_checkable
+class TeleportPort(SimRobotPort, Protocol):
+    """A robot the simulator can move by hand (MobileSim's SIM_SET_POSE)."""
+
+    def teleport(self, pose: Pose2) -> None:
+        """Put the robot at the true pose ``pose`` (world frame) at once; its odometry keeps
+        counting from where it was, and its next laser scan is taken from the new pose."""
