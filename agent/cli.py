@@ -36,6 +36,7 @@ from agent.transport.session import ZenohFlags
 from agent.types import RobotId, Role
 
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 log = logging.getLogger("pe-agent")
 
@@ -58,7 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--version", action="version", version=f"pe-agent {agent.__version__}")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress line and no summary (the exit code and --result-json still tell)")
+    p.add_argument("--log-level", type=str.upper, choices=LOG_LEVELS,
+                   help="log level (default WARNING; overrides -v)")
     g = p.add_argument_group("what to run")
     g.add_argument("--sim", action="store_true", help="play against the simulator instead of hardware")
     g.add_argument(
@@ -102,6 +107,14 @@ def build_parser() -> argparse.ArgumentParser:
         "of the building with pauses; the lasers see them, they hide the evader from the cameras, "
         "block robots, and the result counts the robot-person contacts",
     )
+    g.add_argument(
+        "--unknown-starts",
+        action="store_const",
+        const=True,
+        help="the pursuers do not know each other's start poses: each maps in its own frame and "
+        "the team's frames are found from the maps (registration) and from seeing each other "
+        "(rendezvous) before maps, poses and sightings are shared; needs blank maps",
+    )
     g.add_argument("--max-time", type=float, help="time limit in simulated seconds (default 300)")
     g.add_argument("--game", help="game id: the Zenoh key prefix pe/<game>/... (default: per launch)")
     g.add_argument("--speed", type=float, help="simulated seconds per wall second (default 1)")
@@ -128,6 +141,13 @@ def build_parser() -> argparse.ArgumentParser:
         "PATH.pursuerN.yaml",
     )
     g.add_argument("--result-json", type=Path, help="write the game's result as JSON here")
+    g.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite existing --result-json, --save and --save-map files (without it an existing "
+        "file is an error; the folder of every output must exist and be writable, all checked "
+        "before the game starts)",
+    )
     g = p.add_argument_group("drivers")
     g.add_argument(
         "--base",
@@ -178,6 +198,7 @@ def _config_from_args(args: argparse.Namespace) -> Config:
         "game_id": args.game,
         "policy": args.policy,
         "evader_policy": args.evader_policy,
+        "unknown_starts": args.unknown_starts,
     }
     sim = {
         "seed": args.seed,
@@ -212,6 +233,8 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         )
     if args.sim and args.camera is not None:
         p.error("--camera is for robot mode; with --sim use --detector camera")
+    if (args.camera or "").strip().lower() == "mobilesim" and (args.laser or "").strip().lower() == "none":
+        p.error("--camera mobilesim (the simulators' stand-in camera) needs the laser: --laser mobilesim")
     if not args.sim and args.map is not None:
         p.error("--map is the simulated world's building; on a robot give the map it may use as --prior-map")
     if args.explore_target is not None and not 0.0 < args.explore_target <= 1.0:
@@ -226,6 +249,42 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error(f"--people must be in 0..{MAX_SIM_PEOPLE} (walkers in the simulated world): {args.people}")
     if args.max_time is not None and args.max_time <= 0:
         p.error("--max-time must be positive")
+
+
+def _output_files(args: argparse.Namespace, config: Config) -> list[tuple[str, Path]]:
+    """Every file this run will write, with the flag that asked for it."""
+    from agent.runtime import map_path_for
+
+    out: list[tuple[str, Path]] = []
+    if args.result_json is not None:
+        out.append(("--result-json", args.result_json))
+    if args.save is not None:
+        out.append(("--save", args.save))
+    if args.save_map is not None:
+        if args.sim and args.role is None:  # every pursuer of the game writes PATH.pursuerN.yaml
+            team = [RobotId(Role.PURSUER, i) for i in range(1, config.sim.pursuers + 1)]
+            yamls = [map_path_for(args.save_map, rid, several=True) for rid in team]
+        else:
+            yamls = [map_path_for(args.save_map, RobotId(Role(args.role), args.id), several=False)]
+        out += [("--save-map", f) for y in yamls for f in (y, y.with_suffix(".pgm"))]
+    return out
+
+
+def _check_outputs(args: argparse.Namespace, config: Config) -> None:
+    """Before anything runs: every output's folder exists and is writable, and no output exists
+    already unless --force (a game's result is never lost to a bad path, nor a file overwritten)."""
+    import os
+
+    for flag, f in _output_files(args, config):
+        folder = f.parent
+        if not folder.is_dir():
+            raise ConfigError(f"{flag} {f}: the folder {folder} does not exist (create it first)")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ConfigError(f"{flag} {f}: the folder {folder} is not writable")
+        if f.is_dir():
+            raise ConfigError(f"{flag} {f}: is a folder, not a file")
+        if f.exists() and not args.force:
+            raise ConfigError(f"{flag} {f}: the file exists (give --force to overwrite it)")
 
 
 def _install_signal_handlers(stop: threading.Event) -> None:
@@ -244,10 +303,11 @@ def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     _check_args(p, args)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
+    level = args.log_level or logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         config = _config_from_args(args)
+        _check_outputs(args, config)
         if args.sim:
             from sim_agent.run import launcher
 

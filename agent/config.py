@@ -122,6 +122,11 @@ class GameConfig:
     # real evader) or "team" (the pursuers' shared states: omniscient; the smart evader's
     # worst case always uses them)
     evader_sensing: str = "laser"
+    # whether the pursuers know each other's start poses: false (the default) puts every SLAM
+    # frame at its configured start in one team frame; true (--unknown-starts) starts each
+    # pursuer in its own frame, and the team's frames are found by map registration and
+    # rendezvous before maps, poses and sightings are shared (agent.coordination.team_frames)
+    unknown_starts: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -348,6 +353,16 @@ def validate(cfg: Config) -> Config:
         (
             g.evader_sensing in EVADER_SENSING,
             f"game.evader_sensing must be one of {', '.join(EVADER_SENSING)}",
+        ),
+        (
+            not (g.unknown_starts and g.prior_map is not None),
+            "game.unknown_starts needs blank maps: a pursuer given a prior map knows its frame"
+            " (leave out game.prior_map / --prior-map)",
+        ),
+        (
+            not (g.unknown_starts and (g.evader_sensing == "team" or g.evader_policy == "smart")),
+            "game.unknown_starts: the evader must sense with its own laser (evader_sensing = laser,"
+            " not the smart evader): the pursuers' shared poses are in frames it cannot place",
         ),
         (s.pursuers >= 1, "sim.pursuers must be at least 1"),
         (s.laser_beams >= 2, "sim.laser_beams must be at least 2"),

@@ -26,18 +26,19 @@ from agent.estimation.occupancy import to_occupancy_grid
 from agent.maps.ros import save_ros_map
 from agent.ports import BaseDriver, Bus, CameraDriver, Clock, LaserDriver, Visualizer
 from agent.types import CameraFrame, DetectionSet, LogLevel, RobotId
-from agent.viz.events import VizItem
+from agent.viz import game_events
+from agent.viz.events import GameEvent, VizItem, event
 
 log = logging.getLogger(__name__)
 
 
 def save_team_map(state: AgentState, yaml_path: Path) -> Path | None:
     """Write the agent's team map (its own merged with its teammates') as a ROS map
-    (``.yaml`` + ``.pgm``); None when the agent ran without SLAM."""
+    (``.yaml`` + ``.pgm``) into an existing folder (the CLI checks it before the game);
+    None when the agent ran without SLAM."""
     merged = team_map(state)
     if merged is None:
         return None
-    yaml_path.parent.mkdir(parents=True, exist_ok=True)
     me = state.ctx.me
     out = save_ros_map(to_occupancy_grid(merged, name=f"{me.role.value}{me.number}"), yaml_path)
     log.warning("%s: team map written to %s", me, out)
@@ -118,6 +119,8 @@ class AgentRunner:
         self.clock = clock
         self.step_times = StepTimes()
         self.last_outputs: Outputs | None = None
+        self._faults: tuple[str, ...] = ()  # the driver faults last logged (logged on change only)
+        self._camera_shown_s = -1e9  # when the viewer last got a camera image
 
     def tick(self, now: float) -> Outputs:
         inbox = self.bus.drain()
@@ -137,6 +140,7 @@ class AgentRunner:
             faults=faults,
         )
         t0 = time.perf_counter()
+        before = self.state
         self.state, out = step(self.state, inputs, now)
         self.step_times.add(time.perf_counter() - t0)
         self.base.command_velocity(*out.command)
@@ -144,15 +148,42 @@ class AgentRunner:
             self.camera.point(out.camera_pan_rad, 0.0, 0.0)
         for m in out.publish:
             self.bus.publish(m)
-        for level, text in out.log:
-            level_no = logging.WARNING if level is LogLevel.WARN else logging.INFO
-            log.log(level_no, "%s: %s", self.state.ctx.me, text)
+        fault_items = self._log(out, faults)
         try:
-            self.viz.log(self.state.tick, now, out.viz)
+            if not isinstance(self.viz, NullViz):
+                self.viz.log(self.state.tick, now, out.viz + fault_items + self._shown(before, inputs, now))
         except Exception:  # visualization must never break the control loop
             log.exception("visualizer failed; continuing")
         self.last_outputs = out
         return out
+
+    def _log(self, out: Outputs, faults: tuple[str, ...]) -> tuple[VizItem, ...]:
+        """The core's log lines, with its per-tick driver-fault lines collapsed into one line per
+        change of the fault set (a laser initialising is one line, not one a tick)."""
+        me = self.state.ctx.me
+        for level, text in out.log:
+            if text.startswith("driver fault: "):
+                continue
+            level_no = logging.WARNING if level is LogLevel.WARN else logging.INFO
+            log.log(level_no, "%s: %s", me, text)
+        if faults == self._faults:
+            return ()
+        gone = [f for f in self._faults if f not in faults]
+        self._faults = faults
+        text = "driver fault: " + "; ".join(faults) if faults else "driver faults cleared: " + "; ".join(gone)
+        log.log(logging.WARNING if faults else logging.INFO, "%s: %s", me, text)
+        return (event(GameEvent.FAULT, str(me), text, "WARN" if faults else "INFO"),)
+
+    def _shown(self, before: AgentState, inputs: Inputs, now: float) -> tuple[VizItem, ...]:
+        """What the viewer gets beyond the core's items: the events of this tick's change of
+        state, and a downscaled camera image a few times a second."""
+        shown: tuple[VizItem, ...] = game_events.transitions(before, self.state)
+        if inputs.frames and now - self._camera_shown_s >= game_events.CAMERA_PERIOD_S:
+            self._camera_shown_s = now
+            me = self.state.ctx.me
+            path = f"cameras/{me.role.value}{me.number}/image"
+            shown += (game_events.camera_image(path, inputs.frames[-1].image),)
+        return shown
 
     def close(self) -> None:
         """Stop the robot and release everything, whatever fails on the way."""

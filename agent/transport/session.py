@@ -4,6 +4,9 @@ The flags follow the zenoh examples (``-m/--mode``, ``-e/--connect``, ``-l/--lis
 ``--no-multicast-scouting``, ``--cfg KEY:VALUE``, ``--zenoh-config FILE``); they are applied
 over the ``[zenoh]`` table of the TOML config, which is applied over the config file. Robot
 mode, the simulation's processes and the launcher all open their sessions here.
+
+Every configuration or connection error is a :class:`ZenohSetupError`, one line that names the
+flag, the ``[zenoh]`` key or the file it came from (the CLI prints it and exits 2).
 """
 
 from __future__ import annotations
@@ -14,8 +17,21 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from agent.tools import zenoh_error
+
 if TYPE_CHECKING:  # zenoh loads in about 0.2 s: the CLI's parser (add_arguments) must not wait for it
     import zenoh
+
+
+class ZenohSetupError(ValueError):
+    """A Zenoh configuration or session that cannot be made, as one line naming its source."""
+
+
+def _insert(conf: zenoh.Config, key: str, value: str, source: str) -> None:
+    try:
+        conf.insert_json5(key, value)
+    except Exception as e:  # zenoh.ZError; Rust panics surface as other exceptions
+        raise ZenohSetupError(f"{source}: Zenoh rejects {key} = {value}: {zenoh_error(e)}") from None
 
 
 def make_zenoh_config(
@@ -35,22 +51,25 @@ def make_zenoh_config(
     """
     import zenoh
 
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    try:
+        conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    except Exception as e:
+        raise ZenohSetupError(f"--zenoh-config {config_file}: {zenoh_error(e)}") from None
     for key, value in (table or {}).items():
-        conf.insert_json5(key, json.dumps(value))
+        _insert(conf, key, json.dumps(value), f"[zenoh] {key}")
     if mode:
-        conf.insert_json5("mode", json.dumps(mode))
+        _insert(conf, "mode", json.dumps(mode), "-m/--mode")
     if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        _insert(conf, "connect/endpoints", json.dumps(list(connect)), "-e/--connect")
     if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        _insert(conf, "listen/endpoints", json.dumps(list(listen)), "-l/--listen")
     if no_multicast_scouting:
-        conf.insert_json5("scouting/multicast/enabled", "false")
+        _insert(conf, "scouting/multicast/enabled", "false", "--no-multicast-scouting")
     for item in cfg:
         key, sep, value = item.partition(":")
-        if not sep:
-            raise ValueError(f"--cfg expects KEY:VALUE, got {item!r}")
-        conf.insert_json5(key, value)
+        if not sep or not key:
+            raise ZenohSetupError(f"--cfg expects KEY:VALUE (a JSON5 value), got {item!r}")
+        _insert(conf, key, value, f"--cfg {item}")
     return conf
 
 
@@ -105,9 +124,18 @@ class ZenohFlags:
 
 
 def open_session(table: dict[str, Any] | None, flags: ZenohFlags | argparse.Namespace) -> zenoh.Session:
-    """Open a Zenoh session from the ``[zenoh]`` table and the command line's flags."""
+    """Open a Zenoh session from the ``[zenoh]`` table and the command line's flags; a
+    :class:`ZenohSetupError` naming what to check when the config or the session fails."""
     if isinstance(flags, argparse.Namespace):
         flags = ZenohFlags.from_args(flags)
     import zenoh
 
-    return zenoh.open(flags.config(table))
+    conf = flags.config(table)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        where = "the endpoints (-e/--connect, -l/--listen), --zenoh-config"
+        if flags.config_file:
+            where += f" {flags.config_file} (its certificate and key files)"
+        raise ZenohSetupError(f"cannot open the Zenoh session: {zenoh_error(e)}; check {where}, "
+                              "--cfg and the [zenoh] table") from None

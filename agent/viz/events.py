@@ -7,6 +7,7 @@ team frame and ``events`` for the text log.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,4 +64,45 @@ class VizGrid:
     style: str = "heat"
 
 
-VizItem = VizPoints | VizLines | VizText | VizScalar | VizGrid
+@dataclass(frozen=True, slots=True)
+class VizImage:
+    """A small RGB image (e.g. a downscaled camera frame): ``pixels`` holds
+    ``height * width * 3`` bytes, row-major, top row first, as a camera sees it."""
+
+    path: str
+    pixels: bytes
+    width: int
+    height: int
+
+
+VizItem = VizPoints | VizLines | VizText | VizScalar | VizGrid | VizImage
+
+
+class GameEvent(StrEnum):
+    """The kinds of row in the viewer's events log (entity ``events/<kind>``)."""
+
+    STARTED = "started"
+    SIGHTING = "sighting"  # a pursuer sees the evader (search -> pursue)
+    EVADER_LOST = "evader_lost"  # ... and loses it again (pursue -> search)
+    CAPTURE = "capture"
+    GAME_OVER = "game_over"  # the game ended without a capture (time-out, abort, explored)
+    PEER_LOST = "peer_lost"
+    PEER_FOUND = "peer_found"  # a teammate heard for the first time, or back after being lost
+    MAP_MERGE = "map_merge"
+    FAULT = "fault"  # a driver fault appeared or cleared
+
+
+EVENTS_PATH = "events"
+
+_LEVELS: dict[GameEvent, str] = {
+    GameEvent.CAPTURE: "WARN",
+    GameEvent.PEER_LOST: "WARN",
+    GameEvent.EVADER_LOST: "WARN",
+    GameEvent.FAULT: "WARN",
+}
+
+
+def event(kind: GameEvent, who: str, text: str, level: str | None = None) -> VizText:
+    """One row of the events log: ``who`` (e.g. ``pursuer/1``) did or saw ``text``; the level
+    defaults by kind (WARN for captures, losses and faults, else INFO)."""
+    return VizText(f"{EVENTS_PATH}/{kind.value}", f"{who}: {text}", level or _LEVELS.get(kind, "INFO"))

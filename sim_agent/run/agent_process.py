@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import sys
 import threading
 import time
 from functools import partial
@@ -39,6 +40,7 @@ log = logging.getLogger(__name__)
 
 FRAME_QUEUE = 64
 FIRST_FRAME_TIMEOUT_S = 120.0
+WAIT_REPORT_S = 3.0  # while no world answers, say so this often
 FRAME_GAP_TIMEOUT_S = 10.0
 TICKS_AFTER_GAME_OVER = 1
 
@@ -51,9 +53,11 @@ def run_sim_agent(
     localization: str = "truth",
     viz: Visualizer | None = None,
     save_map: Path | None = None,
+    report_wait: bool = True,
 ) -> int:
-    """Run until the game is over (0), the world goes silent (1) or ``stop`` is set (0);
-    then write the SLAM team map to ``save_map``, if given."""
+    """Run until the game is over (0), the world goes silent (1), no world answers in
+    FIRST_FRAME_TIMEOUT_S (2) or ``stop`` is set (0); then write the SLAM team map to
+    ``save_map``, if given. While no world answers, say so every WAIT_REPORT_S (``report_wait``)."""
     game = config.game.game_id
     frames: queue.Queue[SensorFrame] = queue.Queue(maxsize=FRAME_QUEUE)
     bad = 0
@@ -86,14 +90,25 @@ def run_sim_agent(
     clock = SimClock(config.sim.speed)
     after = 0
     last_frame = time.monotonic()
+    reported = last_frame
     try:
         while not stop.is_set():
             try:
                 f = frames.get(timeout=0.5)
             except queue.Empty:
-                patience = FRAME_GAP_TIMEOUT_S if runner else FIRST_FRAME_TIMEOUT_S
-                if time.monotonic() - last_frame > patience:
-                    log.error("%s: no sensor frames from the world for %.0f s; giving up", me, patience)
+                now = time.monotonic()
+                if runner is None and now - last_frame > FIRST_FRAME_TIMEOUT_S:
+                    print(f"pe-agent: error: {me}: no world answered in {FIRST_FRAME_TIMEOUT_S:.0f} s "
+                          f"(game {game}); is 'pe-agent --sim --world-only' running with this --game, "
+                          "and reachable on -e/--connect?", file=sys.stderr)
+                    return 2
+                if runner is None and report_wait and now - reported >= WAIT_REPORT_S:
+                    reported = now
+                    print(f"{me}: waiting for the world of game {game} ({now - last_frame:.0f} s): "
+                          f"{_peers(session)}", file=sys.stderr, flush=True)
+                if runner is not None and now - last_frame > FRAME_GAP_TIMEOUT_S:
+                    log.error("%s: no sensor frames from the world for %.0f s; giving up", me,
+                              FRAME_GAP_TIMEOUT_S)
                     return 1
                 continue
             last_frame = time.monotonic()
@@ -138,6 +153,17 @@ def run_sim_agent(
         else:
             bus.close()
         sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh leaves it untyped
+
+
+def _peers(session: zenoh.Session) -> str:
+    """What the session is connected to, for the waiting message."""
+    try:
+        n = len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
+    except Exception:
+        return "no sensor frames yet"
+    if n == 0:
+        return "no sensor frames yet, and no Zenoh peer connected (check -e/--connect)"
+    return f"no sensor frames yet; connected to {n} Zenoh peer(s), none of them serving it yet"
 
 
 class SimClock:

@@ -4,6 +4,11 @@
 ``--world-only`` and ``--role/--id``), all over Zenoh on loopback with multicast scouting off:
 the world listens on a free local port and everyone else connects to it. It shows the game's
 progress from the world's status messages, prints a summary, and ends every child by PID.
+
+Everything that can be checked is checked before any process starts (:func:`preflight`: seed,
+team size, maps, Zenoh flags). A recording saved by several processes is written in parts to a
+private temporary folder and merged from there into ``--save`` (also after Ctrl-C); with
+``--serve`` the recording stays served after the game until Ctrl-C.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -26,16 +32,16 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import zenoh
 
-from agent.config import Config
+from agent.config import Config, ConfigError
 from agent.maps.loader import load_map
 from agent.ports import Visualizer
 from agent.protocol import keys
 from agent.runtime import map_path_for, save_team_map
 from agent.transport.session import ZenohFlags, open_session
 from agent.types import RobotId, Role
-from agent.viz.sink import RerunSink, open_recording
+from agent.viz.sink import DEFAULT_VIEWER_URL, RerunSink, open_recording, viewer_executable
+from agent.viz.terminal import ProgressPrinter, progress_line
 from sim_agent.run.lockstep import LockstepGame, Progress
 from sim_agent.world import scenario
 from sim_agent.world.referee import EXPLORED, GameResult
@@ -46,7 +52,8 @@ log = logging.getLogger(__name__)
 # exploration-only game), time-out, error
 EXIT_CAPTURE, EXIT_TIMEOUT, EXIT_ERROR = 0, 1, 2
 STARTUP_TIMEOUT_S = 120.0
-
+WAIT_REPORT_S = 5.0  # how often a process waiting for its peers says who it still waits for
+MAX_SIM_PURSUERS = 19  # with the evader, the 20-robot team the design plans for (one process each)
 
 def exit_code(result: GameResult) -> int:
     """0 when the game reached its goal (capture, or explored), 1 on time-out."""
@@ -97,6 +104,44 @@ def summary(result: GameResult, explore_target: float | None = None) -> str:
     return "\n".join(lines)
 
 
+
+# ---------------------------------------------------------------- checks before anything starts
+
+
+def _zenoh_flags_given(args: argparse.Namespace) -> list[str]:
+    given = [("-e/--connect", args.connect), ("-l/--listen", args.listen), ("-m/--mode", args.mode),
+             ("--cfg", args.cfg), ("--zenoh-config", args.zenoh_config)]
+    return [name for name, value in given if value]
+
+
+def preflight(config: Config, args: argparse.Namespace) -> None:
+    """Fail with one clear ConfigError before any process starts: seed, team size, the maps,
+    and the Zenoh flags this kind of run cannot honour (or a Zenoh config that does not build)."""
+    if config.sim.seed < 0:
+        raise ConfigError(f"--seed must be a non-negative integer, got {config.sim.seed}")
+    if config.sim.pursuers > MAX_SIM_PURSUERS:
+        raise ConfigError(
+            f"--pursuers {config.sim.pursuers}: at most {MAX_SIM_PURSUERS} (MAX_SIM_PURSUERS: with the "
+            "evader, the largest team the agents are designed for)"
+        )
+    load_map(config.game.map, config.sim.map_resolution_m)
+    if config.game.prior_map is not None:
+        load_map(config.game.prior_map, config.sim.map_resolution_m)
+    given = _zenoh_flags_given(args)
+    if args.lockstep and given:
+        raise ConfigError(f"--lockstep plays in one process without Zenoh: drop {', '.join(given)}")
+    whole = not (args.lockstep or args.world_only or args.role)
+    endpoints = [g for g in given if g in ("-e/--connect", "-l/--listen", "-m/--mode")]
+    if whole and endpoints:
+        raise ConfigError(
+            f"a whole simulated game runs its processes on loopback, so {', '.join(endpoints)} cannot "
+            "apply; to play over a network run 'pe-agent --sim --world-only -l ...' and "
+            "'pe-agent --sim --role R --id N -e ...' (--cfg and --zenoh-config are passed on)"
+        )
+    if not args.lockstep:
+        ZenohFlags.from_args(args).config(config.zenoh)  # a ZenohSetupError naming the flag or key
+
+
 def _sink(args: argparse.Namespace, save_suffix: str = "") -> RerunSink:
     save = args.save
     if save is not None and save_suffix:
@@ -104,39 +149,27 @@ def _sink(args: argparse.Namespace, save_suffix: str = "") -> RerunSink:
     return RerunSink(spawn=args.spawn, connect_url=args.connect_viewer, save_path=save, serve=args.serve)
 
 
+def _viewer_url(args: argparse.Namespace) -> str:
+    return str(args.connect_viewer or DEFAULT_VIEWER_URL)
+
+
+def _serve_until_interrupted(url: str, stop: threading.Event | None = None) -> None:
+    """After the game: keep the recording served for viewers until Ctrl-C."""
+    print(f"Rerun: the game is over; still serving the recording at {url} until Ctrl-C", file=sys.stderr,
+          flush=True)
+    if stop is None:
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop.wait()
+
+
 def _explore_target(config: Config) -> float | None:
     """The target of an exploration-only game (None: a pursuit game)."""
     return config.game.explore_target if scenario.exploration_only(config) else None
 
 
-def _progress_line(
-    t: float, phases: dict[str, str], dist: dict[str, float], explored: float | None = None
-) -> str:
-    parts = [f"t={t:6.1f} s"] + ([f"explored {explored:.0%}"] if explored is not None else [])
-    for rid in sorted(phases):
-        d = dist.get(rid)
-        parts.append(f"{rid} {phases[rid]}" + (f" d={d:.1f}m" if d is not None else ""))
-    return " | ".join(parts)
-
-
-class _Printer:
-    """Progress on stderr: one rewritten line on a terminal, a line every 10 s otherwise."""
-
-    def __init__(self) -> None:
-        self.tty = sys.stderr.isatty()
-        self.last = -1e9
-
-    def show(self, t: float, line: str) -> None:
-        if self.tty:
-            sys.stderr.write("\r" + line[:160].ljust(160))
-            sys.stderr.flush()
-        elif t - self.last >= 10.0:
-            sys.stderr.write(line + "\n")
-            self.last = t
-
-    def done(self) -> None:
-        if self.tty:
-            sys.stderr.write("\n")
+def _cameras(config: Config) -> bool:
+    return config.sim.detector == "camera"
 
 
 # ---------------------------------------------------------------- lock-step
@@ -144,9 +177,11 @@ class _Printer:
 
 def run_lockstep(config: Config, args: argparse.Namespace) -> int:
     """World and agents in one process; same seed, same game, bit for bit."""
+    preflight(config, args)
     viz: Visualizer | None = None
     world_viz = None
-    opened = open_recording(f"{config.game.game_id}-{config.sim.seed}", _sink(args))
+    team = scenario.game_team(config)
+    opened = open_recording(f"{config.game.game_id}-{config.sim.seed}", _sink(args), team, _cameras(config))
     if opened is not None:
         from agent.viz.rerun_viz import RerunViz, log_map
         from sim_agent.world.viz import WorldViz
@@ -157,12 +192,12 @@ def run_lockstep(config: Config, args: argparse.Namespace) -> int:
         log_map(rec, load_map(config.game.map, config.sim.map_resolution_m))
         viz, world_viz = RerunViz(rec), WorldViz(rec)
     game = LockstepGame(config, localization=args.localization, viz=viz, world_viz=world_viz)
-    printer = _Printer()
+    printer = ProgressPrinter(args.quiet)
 
     def progress(p: Progress) -> None:
         printer.show(
             p.sim_time_s,
-            _progress_line(
+            progress_line(
                 p.sim_time_s,
                 {str(k): v for k, v in p.phases.items()},
                 {str(k): v for k, v in p.distances_m.items()},
@@ -171,20 +206,26 @@ def run_lockstep(config: Config, args: argparse.Namespace) -> int:
         )
 
     t0 = time.perf_counter()
-    result = game.run(progress)
-    printer.done()
+    try:
+        result = game.run(progress)
+    finally:
+        printer.done()
+        if viz is not None:
+            viz.close()
     result.extra["wall_time_s"] = round(time.perf_counter() - t0, 3)
     if args.save_map is not None:
         for rid, runner in sorted(game.runners.items()):
             if rid.role is Role.PURSUER:
                 save_team_map(runner.state, map_path_for(args.save_map, rid, several=True))
-    if viz is not None:
-        viz.close()
-    return _finish(result, args, _explore_target(config))
+    code = _finish(result, args, _explore_target(config))
+    if opened is not None and opened[1]:
+        _serve_until_interrupted(opened[1])
+    return code
 
 
 def _finish(result: GameResult, args: argparse.Namespace, explore_target: float | None = None) -> int:
-    print(summary(result, explore_target))
+    if not args.quiet:
+        print(summary(result, explore_target))
     if args.result_json:
         result.write(args.result_json)
     return exit_code(result)
@@ -200,54 +241,89 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not args.quiet:
+        print(text, file=sys.stderr, flush=True)
+
+
 def run_world(config: Config, args: argparse.Namespace) -> int:
-    """The world process: wait for every robot's agent, play, report."""
+    """The world process: wait for every robot's agent (saying who it waits for), play with
+    progress on the terminal, print the summary."""
     from sim_agent.run.world_server import WorldServer
 
+    preflight(config, args)
     stop = _stop_on_signals()
     session = open_session(config.zenoh, args)
     world_viz = None
-    opened = open_recording(config.game.game_id, _sink(args, "world"))
+    # the world's part lays the recording out (a launcher serving or spawning already did)
+    opened = open_recording(config.game.game_id, _sink(args, "world"), scenario.game_team(config),
+                            _cameras(config), layout=args.save is not None or args.serve)
     if opened is not None:
-        from agent.viz.rerun_viz import log_map
+        from agent.viz.rerun_viz import close_stream, log_map
         from sim_agent.world.viz import WorldViz
 
+        if opened[1]:
+            print(f"Rerun: serving at {opened[1]}", file=sys.stderr)
         log_map(opened[0], load_map(config.game.map, config.sim.map_resolution_m))
         world_viz = WorldViz(opened[0])
     server = WorldServer(config, session, world_viz)
+    printer = ProgressPrinter(args.quiet)
     try:
-        missing = server.wait_for_robots(STARTUP_TIMEOUT_S)
-        if missing:
-            print(
-                f"pe-agent: error: robots never came up: {', '.join(map(str, sorted(missing)))}",
-                file=sys.stderr,
-            )
+        missing = _wait_for_robots(server, args, stop)
+        if stop.is_set():
+            print("pe-agent: error: interrupted while waiting for the robots", file=sys.stderr)
             return EXIT_ERROR
-        result = server.run(stop)
+        if missing:
+            print(f"pe-agent: error: robots never came up: {', '.join(map(str, sorted(missing)))}",
+                  file=sys.stderr)
+            return EXIT_ERROR
+        _say(args, f"world: every robot is up; playing game {config.game.game_id}")
+        result = server.run(stop, printer.status)
     finally:
+        printer.done()
         server.close()
         if opened is not None:
-            opened[0].flush(timeout_sec=2.0)
+            close_stream(opened[0])
         session.close()  # type: ignore[no-untyped-call]  # zenoh leaves it untyped
-    if args.result_json:
-        result.write(args.result_json)
-    return exit_code(result)
+    code = _finish(result, args, _explore_target(config))
+    if opened is not None and opened[1] and not stop.is_set():
+        _serve_until_interrupted(opened[1], stop)
+    return code
+
+
+def _wait_for_robots(server: Any, args: argparse.Namespace, stop: threading.Event) -> set[RobotId]:
+    """Wait up to STARTUP_TIMEOUT_S for every robot, naming the missing ones every WAIT_REPORT_S."""
+    expected = set(server.world.robots)
+    game = server.game
+    _say(args, f"world: game {game}: waiting for {', '.join(map(str, sorted(expected)))}")
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    missing = expected
+    while not stop.is_set() and time.monotonic() < deadline:
+        missing = server.wait_for_robots(min(WAIT_REPORT_S, max(0.1, deadline - time.monotonic())))
+        if not missing:
+            return set()
+        up = sorted(expected - missing)
+        _say(args, f"world: still waiting for {', '.join(map(str, sorted(missing)))}"
+                   + (f" (up: {', '.join(map(str, up))})" if up else ""))
+    return set(missing)
 
 
 def run_agent(config: Config, args: argparse.Namespace, me: RobotId) -> int:
     """One agent with simulated drivers, attached to a running world."""
     from sim_agent.run.agent_process import run_sim_agent
 
+    preflight(config, args)
     stop = _stop_on_signals()
     viz = None
-    opened = open_recording(config.game.game_id, _sink(args, f"{me.role.value}{me.number}"))
+    opened = open_recording(config.game.game_id, _sink(args, f"{me.role.value}{me.number}"), layout=False)
     if opened is not None:
         from agent.viz.rerun_viz import RerunViz
 
         viz = RerunViz(opened[0])
     session = open_session(config.zenoh, args)
     save = map_path_for(args.save_map, me, several=False) if args.save_map is not None else None
-    return run_sim_agent(config, me, session, stop, args.localization, viz, save)
+    return run_sim_agent(config, me, session, stop, args.localization, viz, save,
+                         report_wait=not args.quiet)
 
 
 def _free_port() -> int:
@@ -257,37 +333,25 @@ def _free_port() -> int:
 
 
 def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str]:
-    """Flags every child shares: the game, the world, the viewer sink."""
+    """Flags every child shares: the game, the world, Zenoh's --cfg and --zenoh-config, the
+    log level; children are --quiet (the launcher shows progress and the summary)."""
     out = [
-        "--sim",
-        "--game",
-        game,
-        "--map",
-        config.game.map,
-        "--seed",
-        str(config.sim.seed),
-        "--pursuers",
-        str(config.sim.pursuers),
-        "--max-time",
-        str(config.game.max_time_s),
-        "--speed",
-        str(config.sim.speed),
-        "--localization",
-        args.localization,
-        "--policy",
-        config.game.policy,
-        "--evader-policy",
-        config.game.evader_policy,
-        "--base",
-        config.sim.base,
-        "--laser",
-        config.sim.laser,
-        "--detector",
-        config.sim.detector,
-        "--people",
-        str(config.sim.people),
+        "--sim", "--quiet",
+        "--game", game,
+        "--map", config.game.map,
+        "--seed", str(config.sim.seed),
+        "--pursuers", str(config.sim.pursuers),
+        "--max-time", str(config.game.max_time_s),
+        "--speed", str(config.sim.speed),
+        "--localization", args.localization,
+        "--policy", config.game.policy,
+        "--evader-policy", config.game.evader_policy,
+        "--base", config.sim.base,
+        "--laser", config.sim.laser,
+        "--detector", config.sim.detector,
+        "--people", str(config.sim.people),
         "--no-multicast-scouting",
-    ]
+    ]  # fmt: skip
     if config.game.prior_map is not None:
         out += ["--prior-map", config.game.prior_map]
     out += ["--explore-target", repr(config.game.explore_target)]
@@ -295,79 +359,76 @@ def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str
         out += ["--config", str(args.config)]
     for c in args.cfg:
         out += ["--cfg", c]
-    out += ["-v"] * args.verbose
+    if args.zenoh_config:
+        out += ["--zenoh-config", str(args.zenoh_config)]
+    if args.force:
+        out.append("--force")
+    out += ["--log-level", args.log_level] if args.log_level else ["-v"] * args.verbose
     return out
 
 
 def run_game(config: Config, args: argparse.Namespace) -> int:
     """A whole game: a world process and one agent process per robot, over Zenoh on loopback."""
+    preflight(config, args)
     game = config.game.game_id if args.game else f"sim{os.getpid()}{uuid.uuid4().hex[:6]}"
     config = replace(config, game=replace(config.game, game_id=game))
+    team = scenario.game_team(config)  # no evader process in an exploration-only game
     port = _free_port()
     seed_ep = f"tcp/127.0.0.1:{port}"
     common = _child_args(args, config, game)
     exe = [sys.executable, "-m", "agent.cli"]
+    stop = _stop_on_signals()
     viewer_args: list[str] = []
     opened = None
+    # private scratch: the world's result file and the recording's parts (never the user's folder)
+    scratch = Path(tempfile.mkdtemp(prefix="pe-agent-"))
+    parts = scratch / "parts"
     if args.spawn or args.serve or args.connect_viewer:
-        # one viewer for everyone: the launcher spawns or serves, the children stream to it
-        opened = open_recording(game, _sink(args))
-        url = (
-            opened[1]
-            if opened and opened[1]
-            else (args.connect_viewer or "rerun+http://127.0.0.1:9876/proxy")
-        )
-        if opened and opened[1]:
-            print(f"Rerun: serving at {url}", file=sys.stderr)
-        viewer_args = ["--connect-viewer", url]
+        # one viewer for everyone: the launcher spawns, serves or checks it, the children stream to it
+        opened = open_recording(game, _sink(args), team, _cameras(config))
+        if opened is not None:
+            if opened[1]:
+                print(f"Rerun: serving at {opened[1]}", file=sys.stderr)
+            viewer_args = ["--connect-viewer", opened[1] or _viewer_url(args)]
     elif args.save:
-        viewer_args = ["--save", str(args.save)]
-    # the world also writes the result to a file, in case its last status is missed
-    scratch = tempfile.TemporaryDirectory(prefix="pe-agent-")
-    result_path = args.result_json or Path(scratch.name) / "result.json"
+        parts.mkdir()
+        viewer_args = ["--save", str(parts / f"{args.save.stem}.rrd")]
+    result_path = scratch / "result.json"
     procs: dict[str, subprocess.Popen[bytes]] = {}
-    world_cmd = [*exe, *common, "--world-only", "--listen", seed_ep, "--result-json", str(result_path),
-                 *viewer_args]
-    procs["world"] = subprocess.Popen(world_cmd)
-    for rid in scenario.game_team(config):  # no evader process in an exploration-only game
-        cmd = [
-            *exe,
-            *common,
-            "--role",
-            rid.role.value,
-            "--id",
-            str(rid.number),
-            "--connect",
-            seed_ep,
-            "--listen",
-            "tcp/127.0.0.1:0",
-            *viewer_args,
-        ]
-        if args.save_map is not None and rid.role is Role.PURSUER:
-            cmd += ["--save-map", str(map_path_for(args.save_map, rid, several=True))]
-        procs[str(rid)] = subprocess.Popen(cmd)
-    print(f"pe-agent: game {game}: world + {len(procs) - 1} agents on {seed_ep}", file=sys.stderr)
-    stop = _stop_on_signals()
+    final: str | None = None
     try:
-        final = _watch(config, args, seed_ep, procs, stop, Path(result_path))
+        world = ["--world-only", "--listen", seed_ep, "--result-json", str(result_path)]
+        procs["world"] = subprocess.Popen([*exe, *common, *world, *viewer_args])
+        for rid in team:
+            cmd = [*exe, *common, "--role", rid.role.value, "--id", str(rid.number), "--connect", seed_ep,
+                   "--listen", "tcp/127.0.0.1:0", *viewer_args]
+            if args.save_map is not None and rid.role is Role.PURSUER:
+                cmd += ["--save-map", str(map_path_for(args.save_map, rid, several=True))]
+            procs[str(rid)] = subprocess.Popen(cmd)
+        _say(args, f"pe-agent: game {game}: world + {len(procs) - 1} agents on {seed_ep}")
+        final = _watch(config, args, seed_ep, procs, stop, result_path)
     finally:
         if stop.is_set():  # pass the interrupt on: each agent stops its robot and exits
             for p in procs.values():
                 if p.poll() is None:
                     p.send_signal(signal.SIGINT)
         _end_children(procs)
-        scratch.cleanup()
         if opened is not None:
-            opened[0].flush(timeout_sec=2.0)
+            from agent.viz.rerun_viz import close_stream
+
+            close_stream(opened[0])
+        if parts.is_dir():
+            _merge_parts(parts, args.save)
+        shutil.rmtree(scratch, ignore_errors=True)  # the parts were moved out if they were kept
     if final is None:
         why = "interrupted, no result" if stop.is_set() else "the world ended without a result"
         print(f"pe-agent: error: {why}", file=sys.stderr)
         return EXIT_ERROR
     result = GameResult(**{k: v for k, v in json.loads(final).items()})
-    print(summary(result, _explore_target(config)))
-    if args.save and not (args.spawn or args.serve or args.connect_viewer):
-        _merge_recordings(args.save)
-    return exit_code(result)
+    code = _finish(result, args, _explore_target(config))
+    if opened is not None and opened[1] and not stop.is_set():
+        _serve_until_interrupted(opened[1], stop)
+    return code
 
 
 def _watch(
@@ -379,7 +440,11 @@ def _watch(
     result_path: Path,
 ) -> str | None:
     """Follow the world's status until it reports a result (returned as JSON text)."""
-    session = open_session(config.zenoh, ZenohFlags(connect=(seed_ep,), no_multicast_scouting=True))
+    import zenoh
+
+    flags = ZenohFlags(connect=(seed_ep,), no_multicast_scouting=True, cfg=tuple(args.cfg),
+                       config_file=args.zenoh_config)
+    session = open_session(config.zenoh, flags)
     latest: dict[str, Any] = {}
     got = threading.Event()
 
@@ -395,21 +460,12 @@ def _watch(
                 got.set()
 
     sub = session.declare_subscriber(keys.sim_status(config.game.game_id), on_status)
-    printer = _Printer()
+    printer = ProgressPrinter(args.quiet)
     deadline_wall = time.monotonic() + STARTUP_TIMEOUT_S + config.game.max_time_s / config.sim.speed * 3 + 60
     try:
         while not got.is_set() and not stop.is_set():
             got.wait(0.5)
-            if latest.get("t") is not None:
-                printer.show(
-                    float(latest["t"]),
-                    _progress_line(
-                        float(latest["t"]),
-                        latest.get("phases", {}),
-                        latest.get("dist", {}),
-                        latest.get("explored"),
-                    ),
-                )
+            printer.status(dict(latest))
             world = procs["world"]
             if world.poll() is not None and not got.is_set():
                 got.wait(1.0)
@@ -447,23 +503,33 @@ def _end_children(procs: dict[str, subprocess.Popen[bytes]], grace_s: float = 5.
             p.wait(timeout=3.0)
 
 
-def _merge_recordings(save: Path) -> None:
-    """Each process saved its own part; merge them into ``save`` with the rerun CLI."""
-    parts = sorted(save.parent.glob(f"{save.stem}.*{save.suffix or '.rrd'}"))
-    exe = Path(sys.executable).with_name("rerun")
+def _merge_parts(parts_dir: Path, save: Path) -> bool:
+    """Merge the processes' parts (every ``.rrd`` in the private ``parts_dir``, nothing else)
+    into ``save`` with ``rerun rrd merge``; when that cannot be done, move the parts folder next
+    to ``save`` and say where. True when ``save`` was written."""
+    parts = sorted(parts_dir.glob("*.rrd"))
     if not parts:
-        return
-    if not exe.exists():
-        print(f"Rerun parts saved as {', '.join(map(str, parts))} (open them together)", file=sys.stderr)
-        return
-    with save.open("wb") as out:
-        ok = (
-            subprocess.run([str(exe), "rrd", "merge", *map(str, parts)], stdout=out, check=False).returncode
-            == 0
-        )
+        print("pe-agent: no Rerun recording parts were written", file=sys.stderr)
+        return False
+    exe = viewer_executable()
+    merged = parts_dir.parent / "merged.rrd"
+    ok = False
+    if exe is not None:
+        with merged.open("wb") as out:
+            run = subprocess.run([exe, "rrd", "merge", *map(str, parts)], stdout=out, stderr=subprocess.PIPE,
+                                 check=False)
+        ok = run.returncode == 0 and merged.stat().st_size > 0
     if ok:
-        for p in parts:
-            p.unlink()
+        shutil.move(str(merged), str(save))
         print(f"Rerun recording saved to {save}", file=sys.stderr)
-    else:
-        print(f"could not merge Rerun parts; they are in {save.parent}", file=sys.stderr)
+        return True
+    kept = save.with_name(f"{save.stem}.parts")
+    n = 1
+    while kept.exists():  # never overwrite: a fresh name
+        n += 1
+        kept = save.with_name(f"{save.stem}.parts{n}")
+    shutil.move(str(parts_dir), str(kept))
+    why = "no 'rerun' program found" if exe is None else "'rerun rrd merge' failed"
+    print(f"pe-agent: could not merge the Rerun recording ({why}); its parts are in {kept} "
+          "(open them together in the viewer)", file=sys.stderr)
+    return False

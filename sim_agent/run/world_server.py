@@ -236,8 +236,11 @@ class WorldServer:
             "result": result.to_json() if result else None,
         }
 
-    def run(self, stop: threading.Event) -> GameResult:
-        """Play the game at ``sim.speed`` times wall time until it ends or ``stop`` is set."""
+    def run(
+        self, stop: threading.Event, on_status: Callable[[dict[str, Any]], None] | None = None
+    ) -> GameResult:
+        """Play the game at ``sim.speed`` times wall time until it ends or ``stop`` is set;
+        ``on_status`` gets every status message (once a simulated second), e.g. for progress."""
         period = DT_S / self.config.sim.speed
         self._publish_frames()
         t0 = time.monotonic()
@@ -262,7 +265,10 @@ class WorldServer:
             if self.world_viz is not None:
                 self.world_viz(self.world)
             if self.world.steps % 10 == 0:
-                self._status.put(msgpack.packb(self.status(), use_bin_type=True))
+                status = self.status()
+                self._status.put(msgpack.packb(status, use_bin_type=True))
+                if on_status is not None:
+                    on_status(status)
         result = self.referee.result()
         result.extra["invalid_messages"] = self.invalid
         if self.failed:

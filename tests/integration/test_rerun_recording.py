@@ -23,7 +23,7 @@ def verify(path: Path) -> None:
     out = subprocess.run([exe, "rrd", "print", str(path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     for entity in ("/world/map", "/world/truth/robots", "/world/agents/pursuer1", "/world/agents/evader0",
-                   "/world/agents/pursuer1/belief/cells", "/world/agents/pursuer1/team_map/cells"):
+                   "/world/layers/belief/pursuer1/cells", "/world/layers/team_map/pursuer1/cells"):
         assert entity in out.stdout, f"{entity} missing from the recording"
 
 
@@ -51,7 +51,7 @@ def test_multiprocess_game_merges_every_process_into_one_recording(tmp_path: Pat
 
 
 def test_grid_items_become_rgba_images_that_keep_the_map_visible() -> None:
-    """Belief: transparent where zero, opaque red-orange at the maximum; SLAM occupancy:
+    """Belief: transparent where zero, opaque (viridis yellow) at the maximum; SLAM occupancy:
     unknown cells transparent, free white, occupied black."""
     from agent.viz.events import VizGrid
     from agent.viz.rerun_viz import grid_rgba
