@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Zenoh flags follow the zenoh examples; Rerun flags follow the Rerun examples, except "
             "that connecting to a viewer is --connect-viewer (--connect is Zenoh's). "
             "Exit codes: 0 capture or explored, 1 time-out, 2 error.\n\n"
-            "Field kit subcommands (pe-agent NAME --help): certs, router, stop, teleop, emulate\n"
+            "Field kit subcommands (pe-agent NAME --help): certs, router, stop, teleop, emulate, team\n"
             + tools.summary()
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -164,7 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--camera",
         metavar="DEVICE",
         help="robot: the PTZ camera's video source (index, /dev/videoN or URL; overrides [camera] "
-        "video, the control line comes from [camera] control) or 'none'",
+        "video, the control line comes from [camera] control), 'none', or 'mobilesim': a STAND-IN "
+        "detector for simulators without a camera (MobileSim, pe-agent emulate) fed by SIMSTAT "
+        "ground truth, refused on a real robot",
     )
     g.add_argument(
         "--detector",

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent.config import Localization, PursuitPolicy
+from agent.coordination import team_frames
 from agent.core import mapping, track
 from agent.core.state import AgentContext, AgentState, Peers, RejectCounts
 from agent.estimation import belief as bel
@@ -24,6 +25,7 @@ from agent.navigation.clearance import surroundings
 from agent.protocol.messages import (
     MAX_MAP_CELLS,
     EvaderReport,
+    FrameLink,
     GameOver,
     MapUpdate,
     Message,
@@ -281,6 +283,7 @@ def fold_messages(
     est, over, lost = state.evader, state.game_over, state.peers.lost
     maps = state.peer_maps
     rejected = state.rejected
+    team = state.frames
     frames: list[Frame] = []
     ends: list[GameOver] = []
     for m in msgs:
@@ -290,6 +293,14 @@ def fold_messages(
         if why is not None:
             rejected = _reject(rejected, why, m, log)
             continue
+        if isinstance(m, FrameLink):
+            team = team_frames.heard_link(team, m)
+            continue
+        team = team_frames.hold(team, m)  # the latest in its own frame, for merging and refits
+        placed = _placed(team, m)
+        if placed is None:  # a teammate whose frame is not linked yet: not used
+            continue
+        m = placed
         if isinstance(m, RobotState):
             peers[m.sender] = m
             seen[m.sender] = now
@@ -321,9 +332,28 @@ def fold_messages(
             log.append((LogLevel.INFO, f"game over ({m.reason}) announced by {m.sender}"))
         else:
             rejected = _reject(rejected, "game_over", m, log)
-    team = replace(state.peers, states=peers, seen_s=seen, lost=lost)
-    state = replace(state, peers=team, peer_maps=maps, evader=est, game_over=over, rejected=rejected)
+    known = replace(state.peers, states=peers, seen_s=seen, lost=lost)
+    state = replace(
+        state, peers=known, peer_maps=maps, evader=est, game_over=over, rejected=rejected, frames=team
+    )
     return state, frames
+
+
+def _placed(frames: team_frames.TeamFrames, m: Message) -> Message | None:
+    """``m`` in this robot's frame (the state transformation), or None when its frame is not
+    linked to this robot's yet; messages without positions pass as they are."""
+    if not isinstance(m, (RobotState, EvaderReport, MapUpdate)):
+        return m
+    t = team_frames.transform_to(frames, m.frame)
+    if t is None:
+        return None
+    if m.frame == frames.mine:
+        return m
+    if isinstance(m, RobotState):
+        return team_frames.transform_state(m, t, frames.mine)
+    if isinstance(m, EvaderReport):
+        return team_frames.transform_report(m, t, frames.mine)
+    return map_merge.transformed(m, t, frames.mine)
 
 
 def fold_lost(state: AgentState, lost: tuple[RobotId, ...], log: Log) -> AgentState:

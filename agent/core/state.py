@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 
 from agent.config import Config, Localization
 from agent.coordination.policies import Decision
+from agent.coordination.team_frames import Candidate, TeamFrames
 from agent.core import mapping
 from agent.core.mapping import KnownMap, MapConfig
 from agent.core.perceive import MarkerPerception, Perception
@@ -163,7 +164,10 @@ class AgentState:
     map each teammate shared and ``map_sent_s`` when this robot last shared its own;
     ``tracks`` the JPDAF tracks of the moving bodies this robot's sensors see (the evader's
     among them, once the marker confirms it); ``rejected`` the peer messages dropped or
-    discounted as implausible, by kind.
+    discounted as implausible, by kind; ``frames`` whose frame is whose (known starts: all
+    the team's; unknown starts: links to the teammates found so far, their held maps and
+    states), ``merge_candidates`` registrations waiting for confirmation and
+    ``merge_tried_s`` when each teammate's map was last registered (:mod:`agent.core.merge`).
     """
 
     ctx: AgentContext
@@ -194,6 +198,9 @@ class AgentState:
     mapped_scans: int = 0
     tracks: Tracks = field(default_factory=Tracks)
     rejected: RejectCounts = field(default_factory=RejectCounts)
+    frames: TeamFrames = field(default_factory=TeamFrames)
+    merge_candidates: dict[RobotId, Candidate] = field(default_factory=dict)
+    merge_tried_s: dict[RobotId, float] = field(default_factory=dict)
 
     @property
     def world(self) -> KnownMap:
@@ -215,12 +222,14 @@ def initial_state(ctx: AgentContext) -> AgentState:
     pursuer = ctx.me.role is Role.PURSUER
     slam = ctx.localization is Localization.SLAM
     loc = start_localizer(ctx.start_pose) if slam else None
+    own_frame = pursuer and ctx.config.game.unknown_starts
     return AgentState(
         ctx=ctx,
         belief=bel.uniform(ctx.known.cells) if pursuer else None,
         localizer=loc,
         known=ctx.known,
         mapper=empty_start_map(ctx.start_pose) if pursuer and not slam else None,
+        frames=TeamFrames(mine=ctx.me if own_frame else None),
     )
 
 

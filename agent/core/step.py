@@ -12,7 +12,9 @@ One tick, by stage:
 2. **fold** (:mod:`agent.core.fold`): the pose (SLAM on odometry and laser by default, with
    the returns of known robots masked, else odometry or ground truth), the own map (SLAM's,
    or the scans at that pose), peers and their shared maps, on a blank map the planning graph
-   and belief cells rebuilt from the team map (:mod:`agent.core.mapping`), the way ahead,
+   and belief cells rebuilt from the team map (:mod:`agent.core.mapping`; with unknown start
+   poses, teammates' frames found first by map registration, :mod:`agent.core.merge`, and
+   their messages transformed on receipt), the way ahead,
    the JPDAF tracks of moving bodies (laser clusters and marker sightings,
    :mod:`agent.core.track`) and the evader estimate from the evader's track, detections into
    reports and the evader belief, the game's end;
@@ -32,7 +34,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from agent.core import decide, fold, perceive, track, viz
+from agent.coordination import team_frames
+from agent.core import decide, fold, merge, perceive, track, viz
 from agent.core.state import AgentState, Inputs, Outputs
 from agent.estimation import map_merge
 from agent.navigation import move, safety
@@ -51,12 +54,16 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     state = fold.fold_map(state, inputs.scans)
     state, frames = fold.fold_messages(state, inputs.messages, now, log)
     state = fold.fold_lost(state, inputs.peers_lost, log)
+    state, links = merge.fold_frames(state, now, log)
+    publish.extend(links)
     state = fold.fold_known(state, now)
     state = fold.fold_scans(state, inputs.scans)
     detections = inputs.detections
     if inputs.frames:
         detections = (*detections, *perceive.detect(inputs.frames, state.scan, ctx.perception))
     state = track.fold_tracks(state, before_map, inputs.scans, detections, now)
+    if inputs.scans:
+        state = merge.fold_rendezvous(state, log)
     state, reports = fold.fold_detections(state, detections)
     publish.extend(reports)
     state = fold.fold_belief(state, frames, reports)
@@ -104,6 +111,8 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
         assert state.own_map is not None
         publish.append(map_merge.to_update(state.own_map, ctx.me, now))
         state = replace(state, map_sent_s=now)
+    if not state.frames.known:  # unknown starts: every pose, report and map says whose frame it is in
+        publish = [team_frames.tag(m, state.frames.mine) for m in publish]
     return state, Outputs((v, w), tuple(publish), state.camera_pan_rad, viz.items(state, before), tuple(log))
 
 

@@ -13,12 +13,13 @@ import math
 from collections.abc import Sequence
 from typing import Protocol
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from agent.estimation.occupancy import GridConfig, LogOddsGrid
 from agent.protocol.messages import MAP_LOGODDS_SCALE, MapUpdate
-from agent.types import RobotId
+from agent.types import Pose2, RobotId
 
 
 def to_update(grid: LogOddsGrid, sender: RobotId, stamp_s: float) -> MapUpdate:
@@ -86,3 +87,28 @@ def merge(grids: Sequence[LogOddsGrid], config: GridConfig | None = None) -> Log
     np.clip(out, cfg.l_min, cfg.l_max, out=out)
     out.flags.writeable = False
     return LogOddsGrid(out, res, x0 + left * res, y0 + down * res)
+
+
+def transformed(m: MapUpdate, t: Pose2, frame: RobotId | None) -> MapUpdate:
+    """A teammate's map in this robot's frame: its cells moved by ``t`` (the teammate's frame
+    into this one, p_me = R p_peer + (x, y)) onto this robot's lattice (origin on multiples of
+    the resolution, so it merges cell for cell), bilinear in log-odds; cells it does not
+    cover are unknown (0)."""
+    r = m.resolution_m
+    h, w = m.logodds.shape
+    c, s = math.cos(t.theta_rad), math.sin(t.theta_rad)
+    xs = m.origin_x_m + np.array([0.0, w * r, 0.0, w * r])
+    ys = m.origin_y_m + np.array([0.0, 0.0, h * r, h * r])
+    tx, ty = c * xs - s * ys + t.x_m, s * xs + c * ys + t.y_m
+    x0, y0 = math.floor(tx.min() / r) * r, math.floor(ty.min() / r) * r
+    cols = max(1, math.ceil((tx.max() - x0) / r))
+    rows = max(1, math.ceil((ty.max() - y0) / r))
+    # source cell (col, row) centre -> destination cell (col, row), both in cell units
+    bx = (c * (m.origin_x_m + r / 2) - s * (m.origin_y_m + r / 2) + t.x_m - x0) / r - 0.5
+    by = (s * (m.origin_x_m + r / 2) + c * (m.origin_y_m + r / 2) + t.y_m - y0) / r - 0.5
+    affine = np.array([[c, -s, bx], [s, c, by]], dtype=np.float64)
+    src = m.logodds.astype(np.float32)
+    out = cv2.warpAffine(src, affine, (cols, rows), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=0.0)
+    q = np.clip(np.round(out), -127, 127).astype(np.int8)
+    return MapUpdate(m.sender, m.stamp_s, r, x0, y0, q, frame)

@@ -4,7 +4,10 @@ Every message is a msgpack map with a protocol version ``v``, a ``type``, the ``
 the sender ``from`` (``"pursuer/1"``) and the sender's timestamp ``t`` (s; sim time in
 simulation). Decoding validates every field; anything malformed, from another game or of an
 unknown version raises :class:`MessageError`, which receivers count and drop.
-Positions are in the team frame (``frame`` = ``"team"``), metres and radians.
+Positions are in metres and radians, in the frame the message names: ``"team"`` (the team
+frame of known start poses) or the sender's own id (its own SLAM frame, which starts at its
+start pose: ``--unknown-starts``); a robot speaks only in the team frame or its own. A
+:class:`FrameLink` says how one of the sender's teammates' frames maps into the sender's.
 
 Decoding also rejects values no robot can send (:func:`check_plausible`, the bounds below):
 negative ranges, fields of view outside (0, 2 pi], covariances that are not symmetric
@@ -19,7 +22,7 @@ import math
 import numbers
 import reprlib
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import msgpack
@@ -29,8 +32,9 @@ from numpy.typing import NDArray
 from agent.types import Pose2, RobotId, Role
 
 # 2: EvaderReport footprints in metres (no cell indices), bearing-only sightings;
-# 3: EvaderReport carries the tracked velocity
-PROTOCOL_VERSION = 3
+# 3: EvaderReport carries the tracked velocity;
+# 4: positions name their frame (the team's or the sender's own), FrameLink
+PROTOCOL_VERSION = 4
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_MAP_CELLS = 4096 * 4096  # a 200 m square at 5 cm; bounds the decompressed size
 
@@ -71,6 +75,7 @@ class RobotState:
     phase: str
     target: tuple[float, float] | None = None
     avoiding: RobotId | None = None
+    frame: RobotId | None = None  # None: the team frame; else the sender's own frame
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +103,7 @@ class EvaderReport:
     bearing_rad: float | None = None
     sigma_bearing_rad: float = 0.0
     velocity_mps: tuple[float, float] | None = None
+    frame: RobotId | None = None  # None: the team frame; else the sender's own frame
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,12 +138,14 @@ class MapUpdate:
     origin_x_m: float
     origin_y_m: float
     logodds: NDArray[np.int8]
+    frame: RobotId | None = None  # None: the team frame; else the sender's own frame
 
     def __eq__(self, other: object) -> bool:
         return (
             isinstance(other, MapUpdate)
-            and (self.sender, self.stamp_s, self.resolution_m, self.origin_x_m, self.origin_y_m)
-            == (other.sender, other.stamp_s, other.resolution_m, other.origin_x_m, other.origin_y_m)
+            and (self.sender, self.stamp_s, self.resolution_m, self.origin_x_m, self.origin_y_m, self.frame)
+            == (other.sender, other.stamp_s, other.resolution_m, other.origin_x_m, other.origin_y_m,
+                other.frame)
             and np.array_equal(self.logodds, other.logodds)
         )
 
@@ -146,9 +154,33 @@ class MapUpdate:
 
 MAP_LOGODDS_SCALE = 16.0  # int8 units per log-odds unit: +-127 covers the mapper's +-4 clamp
 
-Message = RobotState | EvaderReport | GameOver | MapUpdate
+
+@dataclass(frozen=True, slots=True)
+class FrameLink:
+    """The sender's accepted transform from teammate ``peer``'s own frame into its own:
+    p_sender = R(theta_rad) p_peer + (x_m, y_m). ``score`` in [0, 1] is the evidence's
+    (registration verification or rendezvous fit); ``source`` how it was found ("map",
+    "rendezvous" or "composed"). Teammates compose links into frames they have no direct
+    transform for; the simulator scores them against the truth."""
+
+    sender: RobotId
+    stamp_s: float
+    peer: RobotId
+    x_m: float
+    y_m: float
+    theta_rad: float
+    score: float
+    source: str = "map"
+
+
+Message = RobotState | EvaderReport | GameOver | MapUpdate | FrameLink
 _PHASES = ("search", "pursue", "flee", "hide", "idle", "stopped", "wander")
 _REASONS = ("capture", "timeout", "abort", "explored")
+_LINK_SOURCES = ("map", "rendezvous", "composed")
+
+
+def _frame_text(frame: RobotId | None) -> str:
+    return "team" if frame is None else str(frame)
 
 
 def encode(msg: Message, game: str) -> bytes:
@@ -162,7 +194,7 @@ def encode(msg: Message, game: str) -> bytes:
             "phase": msg.phase,
             "target": list(msg.target) if msg.target is not None else None,
             "avoiding": str(msg.avoiding) if msg.avoiding is not None else None,
-            "frame": "team",
+            "frame": _frame_text(msg.frame),
         }
     elif isinstance(msg, EvaderReport):
         body = {
@@ -173,7 +205,7 @@ def encode(msg: Message, game: str) -> bytes:
             "cam": [msg.pan_rad, msg.fov_rad, msg.range_m],
             "bearing": [msg.bearing_rad, msg.sigma_bearing_rad] if msg.bearing_rad is not None else None,
             "vel": list(msg.velocity_mps) if msg.velocity_mps is not None else None,
-            "frame": "team",
+            "frame": _frame_text(msg.frame),
         }
     elif isinstance(msg, MapUpdate):
         h, w = msg.logodds.shape
@@ -183,7 +215,15 @@ def encode(msg: Message, game: str) -> bytes:
             "origin": [msg.origin_x_m, msg.origin_y_m],
             "size": [w, h],
             "cells": zlib.compress(np.ascontiguousarray(msg.logodds, dtype=np.int8).tobytes(), 6),
-            "frame": "team",
+            "frame": _frame_text(msg.frame),
+        }
+    elif isinstance(msg, FrameLink):
+        body = {
+            "type": "frame_link",
+            "peer": str(msg.peer),
+            "transform": [msg.x_m, msg.y_m, msg.theta_rad],
+            "score": msg.score,
+            "source": msg.source,
         }
     else:
         body = {
@@ -334,6 +374,15 @@ def check_plausible(msg: Message) -> Message:
             _check_robot(msg.captured_by, "by")
         if msg.distance_m is not None:
             _bounded(msg.distance_m, "dist", 0.0, MAX_POSITION_M)
+    elif isinstance(msg, FrameLink):
+        _check_robot(msg.peer, "peer")
+        if msg.peer == msg.sender:
+            raise MessageError("field 'peer': a robot links its frame to a teammate's, not its own")
+        _point((msg.x_m, msg.y_m), "transform")
+        _bounded(msg.theta_rad, "transform", -MAX_ANGLE_RAD, MAX_ANGLE_RAD)
+        _bounded(msg.score, "score", 0.0, 1.0)
+        if msg.source not in _LINK_SOURCES:
+            raise MessageError(f"unknown frame link source {_show(msg.source)}")
     elif isinstance(msg, MapUpdate):
         _bounded(msg.resolution_m, "res", MIN_MAP_RESOLUTION_M, MAX_MAP_RESOLUTION_M)
         _point((msg.origin_x_m, msg.origin_y_m), "origin")
@@ -377,8 +426,12 @@ def _parse(d: object, game: str) -> Message:
     sender = _robot(d.get("from"), "from")
     t = _num(d, "t")
     kind = d.get("type")
-    if d.get("frame", "team") != "team" and kind in ("state", "evader", "map"):
-        raise MessageError(f"positions must be in the team frame, got frame {_show(d.get('frame'))}")
+    frame: RobotId | None = None
+    if kind in ("state", "evader", "map"):
+        text = d.get("frame", "team")
+        if text != "team" and text != str(sender):
+            raise MessageError(f"positions must be in the team frame or the sender's own, got {_show(text)}")
+        frame = None if text == "team" else sender
     if kind == "state":
         x, y, th = _vec(d, "pose", 3)  # type: ignore[misc]
         v, w = _vec(d, "vel", 2)  # type: ignore[misc]
@@ -388,7 +441,7 @@ def _parse(d: object, game: str) -> Message:
         target = _vec(d, "target", 2, optional=True)
         avoiding = d.get("avoiding")
         avoided = _robot(avoiding, "avoiding") if avoiding is not None else None
-        return RobotState(sender, t, Pose2(x, y, th), v, w, phase, target, avoided)  # type: ignore[arg-type]
+        return RobotState(sender, t, Pose2(x, y, th), v, w, phase, target, avoided, frame)  # type: ignore[arg-type]
     if kind == "evader":
         ox, oy, oth = _vec(d, "observer", 3)  # type: ignore[misc]
         pos = _vec(d, "pos", 2, optional=True)
@@ -400,7 +453,7 @@ def _parse(d: object, game: str) -> Message:
         if bearing is not None:
             b, sb = bearing
         vel = _vec(d, "vel", 2, optional=True)
-        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, b, sb, vel)  # type: ignore[arg-type]
+        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, b, sb, vel, frame)  # type: ignore[arg-type]
     if kind == "game_over":
         reason = d.get("reason")
         if reason not in _REASONS:
@@ -415,7 +468,13 @@ def _parse(d: object, game: str) -> Message:
             _num(d, "dist") if dist is not None else None,
         )
     if kind == "map":
-        return _decode_map(d, sender, t)
+        return replace(_decode_map(d, sender, t), frame=frame)
+    if kind == "frame_link":
+        tx, ty, tth = _vec(d, "transform", 3)  # type: ignore[misc]
+        source = d.get("source")
+        if source not in _LINK_SOURCES:
+            raise MessageError(f"unknown frame link source {_show(source)}")
+        return FrameLink(sender, t, _robot(d.get("peer"), "peer"), tx, ty, tth, _num(d, "score"), source)
     raise MessageError(f"unknown message type {_show(kind)}")
 
 

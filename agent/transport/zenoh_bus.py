@@ -1,7 +1,7 @@
 """The team bus over Eclipse Zenoh: one session per process, msgpack messages, liveliness.
 
 Key space (see :mod:`agent.protocol.keys`): every robot publishes its state and evader
-reports under its own key and subscribes to everyone's; game-wide events go to
+reports (and frame links) under its own key and subscribes to everyone's; game-wide events go to
 ``pe/<game>/events``. Each robot holds a liveliness token ``pe/<game>/alive/<role>/<id>``;
 when a token disappears (process died, link lost for longer than the lease) the others get a
 ``lost`` input. Zenoh callbacks only decode and enqueue into bounded queues; malformed or
@@ -22,7 +22,7 @@ import zenoh
 from agent.ports import Inbox
 from agent.protocol import keys
 from agent.protocol import messages as wire
-from agent.protocol.messages import EvaderReport, GameOver, MapUpdate, Message, RobotState
+from agent.protocol.messages import EvaderReport, FrameLink, GameOver, MapUpdate, Message, RobotState
 from agent.types import RobotId
 
 log = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ class ZenohBus:
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
                 express=True,
             )
-            for topic in ("state", "evader")
+            for topic in ("state", "evader", "frames")
         }
         # maps are large and superseded by the next one: lower priority, never block the loop
         self._pubs["map"] = session.declare_publisher(
@@ -64,7 +64,7 @@ class ZenohBus:
         )
         self._subs = [
             session.declare_subscriber(keys.all_robots_topic(game, t), self._on_sample)
-            for t in ("state", "evader", "map")
+            for t in ("state", "evader", "map", "frames")
         ]
         self._subs.append(session.declare_subscriber(keys.events(game), self._on_sample))
         self._token = session.liveliness().declare_token(keys.alive(game, me))
@@ -105,6 +105,8 @@ class ZenohBus:
             self._pubs["evader"].put(payload)
         elif isinstance(msg, MapUpdate):
             self._pubs["map"].put(payload)
+        elif isinstance(msg, FrameLink):
+            self._pubs["frames"].put(payload)
         elif isinstance(msg, GameOver):
             self._events.put(payload)
 

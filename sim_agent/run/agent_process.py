@@ -86,6 +86,8 @@ def run_sim_agent(
     world_grid = load_map(config.game.map, config.sim.map_resolution_m)
     config = scenario.with_game_area(config, world_grid)
     grid = agent_map(config, me, world_grid)
+    world_config = config  # the game as the world plays it (the referee's frame)
+    config = scenario.agent_config(config, me)
     runner: AgentRunner | None = None
     clock = SimClock(config.sim.speed)
     after = 0
@@ -119,7 +121,7 @@ def run_sim_agent(
                     config,
                     me,
                     grid,
-                    f.start,
+                    scenario.agent_start(world_config, me, f.start),
                     localization=localization,
                     open_drivers=partial(_open_drivers, config, me, f.ports, io, localization == "truth"),
                     open_bus=lambda: bus,  # joined at the start: the world waits for every token
@@ -133,7 +135,7 @@ def run_sim_agent(
                     type(runner.base).__name__,
                     type(runner.laser).__name__,
                 )
-            io.odometry.append(f.odometry)
+            io.odometry.append(scenario.agent_odometry(world_config, me, f.start, f.odometry))
             if f.scan is not None:
                 io.scans.append(f.scan)
             if f.camera is not None:

@@ -80,13 +80,17 @@ class LockstepGame:
         self.config = config
         self.world, starts = setup_world(config, self.grid)
         self.hub = MemoryHub(config.game.game_id)
-        self.referee = Referee(config, self.world, config.game.map)
+        self.referee = Referee(config, self.world, config.game.map, starts)
         self.world_viz = world_viz
         self.clock = WorldClock(self.world)
         self.ios: dict[RobotId, RobotIO] = {}
         self.runners: dict[RobotId, AgentRunner] = {}
-        seeds = [(p.x_m, p.y_m) for r, p in starts.items() if r.role is Role.PURSUER]
+        self.starts = starts
+        team_seeds = [(p.x_m, p.y_m) for r, p in starts.items() if r.role is Role.PURSUER]
         for rid in sorted(self.world.robots):
+            start = scenario.agent_start(config, rid, starts[rid])
+            # in its own frame a pursuer knows only where it is itself
+            seeds = [(start.x_m, start.y_m)] if scenario.own_frame(config, rid) else team_seeds
             io = RobotIO(
                 send_velocity=partial(self.world.command, rid),
                 send_pan=partial(self.world.set_camera_pan, rid),
@@ -95,10 +99,10 @@ class LockstepGame:
             given = agent_map(config, rid, self.grid)
             self.runners[rid] = build_runner(
                 RunMode.LOCKSTEP,
-                config,
+                scenario.agent_config(config, rid),
                 rid,
                 given,
-                starts[rid],
+                start,
                 localization=localization,
                 open_drivers=partial(_sim_drivers, io, rid),
                 open_bus=partial(self.hub.endpoint, rid),
@@ -120,7 +124,7 @@ class LockstepGame:
         for rid, io in self.ios.items():
             if rid not in self.runners:
                 continue
-            io.odometry.append(w.odometry(rid))
+            io.odometry.append(scenario.agent_odometry(self.config, rid, self.starts[rid], w.odometry(rid)))
             if laser:
                 io.scans.append(w.scan(rid))
             if camera and rid.role is Role.PURSUER:

@@ -57,7 +57,7 @@ class WorldServer:
             grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m
         )
         self.world = World(grid, [(r, self.starts[r]) for r in robots], config.sim, config.robot, rng)
-        self.referee = Referee(config, self.world, config.game.map)
+        self.referee = Referee(config, self.world, config.game.map, self.starts)
         self.world_viz = world_viz
         self._world_lock = threading.Lock()
         self._emulators: list[P2osEmulator | SickLmsEmulator] = []

@@ -20,14 +20,16 @@ the ones the robot is to blame for (it was moving toward the person), which are 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import agent
 from agent.config import Config
-from agent.protocol.messages import GameOver, MapUpdate, Message, RobotState
-from agent.types import RobotId, Role
+from agent.estimation import map_merge
+from agent.protocol.messages import FrameLink, GameOver, MapUpdate, Message, RobotState
+from agent.types import Pose2, RobotId, Role, wrap_angle
 from sim_agent.world.coverage import CoverageScorer, free_area
 from sim_agent.world.scenario import exploration_only
 from sim_agent.world.simulator import World
@@ -84,6 +86,15 @@ class GameResult:
     evader_sensing: str = "laser"
     """What the evader played against: its own laser's tracks, or the team's shared states
     ("team", and always for the smart evader's worst case)."""
+    unknown_starts: bool = False
+    """Whether the pursuers started without knowing each other's start poses."""
+    merge_time_s: dict[str, float | None] = field(default_factory=dict)
+    """Unknown starts, per pursuer: when it first linked its last teammate's frame (None: not all)."""
+    merge_error_m: dict[str, float | None] = field(default_factory=dict)
+    """Unknown starts, per pursuer: the worst position error of its last announced links against
+    the true relative start poses (None: no link)."""
+    merge_error_deg: dict[str, float | None] = field(default_factory=dict)
+    """The same, heading error in degrees."""
     false_captures: list[dict[str, Any]] = field(default_factory=list)
     """Capture announcements the truth did not support: {"t_s", "by" (the pursuer named),
     "announced_by", "true_distance_m" (None: no such pursuer)}; the game went on after each.
@@ -105,8 +116,13 @@ def _mark_key(t_s: float) -> str:
 class Referee:
     """Decides when the game is over and summarises it."""
 
-    def __init__(self, config: Config, world: World, map_name: str) -> None:
+    def __init__(
+        self, config: Config, world: World, map_name: str, starts: dict[RobotId, Pose2] | None = None
+    ) -> None:
         self.config = config
+        self.starts = starts or {}  # true start poses: own-frame maps and links are judged on them
+        self.links: dict[tuple[RobotId, RobotId], FrameLink] = {}
+        self.linked_s: dict[tuple[RobotId, RobotId], float] = {}
         self.world = world
         self.map_name = map_name
         self.over: GameOver | None = None
@@ -130,7 +146,14 @@ class Referee:
                 self.phases[m.sender] = m.phase
             elif isinstance(m, MapUpdate):
                 if m.sender.role is Role.PURSUER:
-                    self.coverage.update(m)
+                    if m.frame is not None and m.frame in self.starts:  # its own frame: into the world's
+                        m = map_merge.transformed(m, self.starts[m.frame], None)
+                    if m.frame is None:
+                        self.coverage.update(m)
+            elif isinstance(m, FrameLink):
+                key = (m.sender, m.peer)
+                self.links[key] = m
+                self.linked_s.setdefault(key, round(m.stamp_s, 3))
             elif isinstance(m, GameOver) and self.over is None:
                 self._judge(m)
 
@@ -217,9 +240,39 @@ class Referee:
             detector=self.config.sim.detector,
             tracking=self.config.game.tracking,
             evader_sensing="team" if g.evader_policy == "smart" else g.evader_sensing,
+            unknown_starts=g.unknown_starts,
+            **self._merge_fields(),
             false_captures=list(self.false_captures),
             extra=self._extra(),
         )
+
+    def _merge_fields(self) -> dict[str, dict[str, float | None]]:
+        """Per pursuer, when it linked its last teammate and the error of its links (unknown
+        starts; empty otherwise)."""
+        if not self.config.game.unknown_starts:
+            return {"merge_time_s": {}, "merge_error_m": {}, "merge_error_deg": {}}
+        pursuers = sorted(r for r in self.world.robots if r.role is Role.PURSUER)
+        time_s: dict[str, float | None] = {}
+        err_m: dict[str, float | None] = {}
+        err_deg: dict[str, float | None] = {}
+        for me in pursuers:
+            mates = [r for r in pursuers if r != me]
+            times = [self.linked_s.get((me, r)) for r in mates]
+            time_s[str(me)] = max(t for t in times if t is not None) if times and None not in times else None
+            worst_m: float | None = None
+            worst_deg: float | None = None
+            for r in mates:
+                link = self.links.get((me, r))
+                if link is None or me not in self.starts or r not in self.starts:
+                    continue
+                true = self.starts[me].inverse().compose(self.starts[r])
+                dm = math.hypot(link.x_m - true.x_m, link.y_m - true.y_m)
+                dd = abs(math.degrees(wrap_angle(link.theta_rad - true.theta_rad)))
+                worst_m = dm if worst_m is None else max(worst_m, dm)
+                worst_deg = dd if worst_deg is None else max(worst_deg, dd)
+            err_m[str(me)] = round(worst_m, 4) if worst_m is not None else None
+            err_deg[str(me)] = round(worst_deg, 3) if worst_deg is not None else None
+        return {"merge_time_s": time_s, "merge_error_m": err_m, "merge_error_deg": err_deg}
 
     def _extra(self) -> dict[str, Any]:
         """Counts the result reports only when they happened (honest games: none)."""

@@ -10,13 +10,14 @@ largest path distance), so the team has to search for it. An exploration-only ga
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
 from agent.config import Config, EvaderPolicy, with_overrides
 from agent.maps.grid import OccupancyGrid
 from agent.maps.planning import PlanningGrid, build_planning_grid
-from agent.types import Pose2, RobotId, Role
+from agent.types import Odometry, Pose2, RobotId, Role
 
 
 def team(n_pursuers: int, evader: bool = True) -> list[RobotId]:
@@ -38,6 +39,35 @@ def with_game_area(config: Config, grid: OccupancyGrid) -> Config:
         return config
     area = (grid.origin_x_m, grid.origin_y_m, grid.origin_x_m + grid.width_m, grid.origin_y_m + grid.height_m)
     return with_overrides(config, "game", area_m=area)
+
+
+def own_frame(config: Config, rid: RobotId) -> bool:
+    """Whether robot ``rid`` plays in its own frame: a pursuer under ``game.unknown_starts``
+    (its SLAM frame starts at its start pose, which no teammate knows). The evader knows its
+    building and where it is in it (the world frame)."""
+    return config.game.unknown_starts and rid.role is Role.PURSUER
+
+
+def agent_start(config: Config, rid: RobotId, true_start: Pose2) -> Pose2:
+    """The start pose an agent is told: its true one in the team frame, or the origin of its
+    own frame (``own_frame``)."""
+    return Pose2(0.0, 0.0, 0.0) if own_frame(config, rid) else true_start
+
+
+def agent_config(config: Config, rid: RobotId) -> Config:
+    """The config an agent gets: in its own frame, without the game's area (the building's
+    outline is in a frame it cannot place)."""
+    if not own_frame(config, rid) or config.game.area_m is None:
+        return config
+    return replace(config, game=replace(config.game, area_m=None))
+
+
+def agent_odometry(config: Config, rid: RobotId, true_start: Pose2, o: Odometry) -> Odometry:
+    """An odometry reading as the agent's driver gives it: the simulator's ground truth
+    re-expressed in the agent's own frame when it has one (``own_frame``)."""
+    if not own_frame(config, rid) or o.truth is None:
+        return o
+    return replace(o, truth=true_start.inverse().compose(o.truth))
 
 
 def game_team(config: Config) -> list[RobotId]:

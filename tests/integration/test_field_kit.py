@@ -650,7 +650,7 @@ def test_top_level_help_lists_the_subcommands_and_each_has_its_own(
     with pytest.raises(SystemExit):
         cli_main(["--help"])
     text = capsys.readouterr().out
-    for name in ("certs", "router", "stop", "teleop", "emulate"):
+    for name in ("certs", "router", "stop", "teleop", "emulate", "team"):
         assert f"pe-agent {name}" in text
         with pytest.raises(SystemExit) as e:
             cli_main([name, "--help"])

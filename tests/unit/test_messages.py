@@ -23,6 +23,9 @@ SAMPLES = [
     EvaderReport(P1, 3.4, Pose2(1.0, 1.0, 0.0), None, None, 0.2, 1.0, 8.0, 0.7, 0.02),
     GameOver(E0, 71.2, "capture", P1, 0.79),
     GameOver(RobotId(Role.WORLD, 0), 300.0, "timeout"),
+    RobotState(P1, 1.0, Pose2(1.0, 2.0, 0.1), 0.0, 0.0, "search", frame=P1),
+    EvaderReport(P1, 3.5, Pose2(1.0, 1.0, 0.0), (4.0, 5.0), frame=P1),
+    wire.FrameLink(P1, 9.0, RobotId(Role.PURSUER, 2), 3.0, -1.5, 0.7, 0.93, "map"),
 ]
 
 
@@ -108,7 +111,7 @@ def test_wrong_shapes_never_raise_anything_but_message_error(d: dict[str, object
 @pytest.mark.parametrize(
     ("field", "value", "match"),
     [
-        ("frame", "pursuer/1", "team frame"),
+        ("frame", "pursuer/2", "team frame or the sender's own"),
         ("t", 1e12, "'t'"),
         ("from", "pursuer/5000", "robot number"),
         ("pose", [1e6, 0.0, 0.0], "pose"),
