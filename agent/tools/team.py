@@ -41,6 +41,10 @@ from agent.types import Pose2, RobotId, Role
 
 START_TIMEOUT_S = 20.0  # a MobileSim handshake takes 0.4 s; a loaded machine, a retry or two
 PLACE_TOLERANCE_M = 0.05  # SIMSTAT reports whole mm; a teleport lands exactly
+# a capture counts when the truth puts the pursuer within r_s plus this, as the simulator's
+# referee judges (sim_agent.world.referee.CAPTURE_TOLERANCE_M): the pursuer decides on its own
+# estimates, a few cm off the truth, and the evader moves on for a tick before it hears
+CAPTURE_TOLERANCE_M = 0.1
 GRACE_S = 1.0  # after GameOver, so every agent has heard it before it is stopped
 
 
@@ -217,7 +221,7 @@ def agent_command(
 
 def summary(results: dict[RobotId, dict[str, Any]], r_s: float) -> tuple[str, bool]:
     """The game as the agents saw it, with the simulator's truth: (text, captured and the
-    capturing pursuer within r_s of the evader by SIMSTAT)."""
+    capturing pursuer within r_s (+ ``CAPTURE_TOLERANCE_M``) of the evader by SIMSTAT)."""
     lines = []
     ends = [r for r in results.values() if r.get("reason")]
     captured_by = next((r["captured_by"] for r in ends if r.get("captured")), None)
@@ -248,7 +252,7 @@ def summary(results: dict[RobotId, dict[str, Any]], r_s: float) -> tuple[str, bo
             f"  {r['robot']}: path {r.get('path_length_m')} m (true {r.get('true_path_length_m')} m), "
             f"estimate {r.get('pose')} vs SIMSTAT {r.get('truth')} ({r.get('pose_error_m')} m off)"
         )
-    ok = captured_by is not None and truth_d is not None and truth_d <= r_s
+    ok = captured_by is not None and truth_d is not None and truth_d <= r_s + CAPTURE_TOLERANCE_M
     return "\n".join(lines), ok
 
 

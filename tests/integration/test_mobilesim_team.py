@@ -317,6 +317,11 @@ def test_team_command_lines_and_summary() -> None:
     assert ok and "CAPTURED by pursuer/1" in text
     far = {**near, E0: {**near[E0], "truth_at_game_over": {"x_m": 2.0, "y_m": 0.0}}}
     assert not team.summary(far, 0.8)[1]
+    # the referee's tolerance: 0.85 m counts (r_s 0.8 + 0.1), 0.95 m does not
+    edge = {**near, E0: {**near[E0], "truth_at_game_over": {"x_m": 0.85, "y_m": 0.0}}}
+    assert team.summary(edge, 0.8)[1]
+    beyond = {**near, E0: {**near[E0], "truth_at_game_over": {"x_m": 0.95, "y_m": 0.0}}}
+    assert not team.summary(beyond, 0.8)[1]
 
 
 def test_camera_mobilesim_needs_the_laser(capsys: pytest.CaptureFixture[str]) -> None:
@@ -426,7 +431,7 @@ def test_a_whole_three_robot_game_through_the_launcher_to_capture(room: Path, tm
             return d["x_m"], d["y_m"]
 
         at_end = math.dist(xy(results[by]["truth_at_game_over"]), xy(results[E0]["truth_at_game_over"]))
-        assert at_end <= r_s, text
+        assert at_end <= r_s + team.CAPTURE_TOLERANCE_M, text
         with emu.lock:
             for rid, r in results.items():
                 body = emu.world.robots[rid]
