@@ -8,6 +8,7 @@ emitted where they happen, with :func:`agent.viz.events.event` and ``GameEvent.M
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import cv2
@@ -53,6 +54,13 @@ def transitions(before: AgentState, after: AgentState) -> tuple[VizText, ...]:
         out.append(event(GameEvent.PEER_FOUND, who, f"{r} is back"))
     for r in sorted(after.peers.states.keys() - before.peers.states.keys() - was_lost):
         out.append(event(GameEvent.PEER_FOUND, who, f"hears {r}"))
+    links = after.frames.links
+    for r in sorted(links.keys() - before.frames.links.keys()):  # unknown starts: a frame linked
+        link = links[r]
+        t = link.transform
+        out.append(event(GameEvent.MAP_MERGE, who, f"merged {r}'s frame ({link.source.value}, score "
+                                                   f"{link.score:.2f}): ({t.x_m:.2f}, {t.y_m:.2f}) m, "
+                                                   f"{math.degrees(t.theta_rad):.1f} deg"))
     return tuple(out)
 
 
