@@ -41,7 +41,7 @@ class RendezvousConfig:
     min_extent_m: float = 1.5  # the inliers' path must span this much (many sightings of 0.1 m noise);
     # a link keeps being refitted as the path grows (merge.fold_rendezvous)
     inlier_m: float = 0.25  # a track's position error (~0.1 m) plus SLAM noise on both sides
-    max_rms_m: float = 0.15  # of the refit on the inliers
+    max_rms_m: float = 0.1  # of the refit on the inliers (right fits: 0.04-0.1 m; a wrong one seen: 0.12)
     hypotheses: int = 600  # RANSAC draws; most are discarded (too close, or not distance-preserving)
     min_span_m: float = 1.0  # the two draws' teammate positions this far apart fix the rotation
     rival_share: float = 0.6  # another transform with this share of the best's inliers: ambiguous

@@ -148,10 +148,12 @@ def fold_rendezvous(
         pending = state.merge_candidates.get(f.peer)
         if pending is not None and not tf.agree(pending.transform, f.transform, tf.FramesConfig()):
             continue
+        in_use = frames.links.get(f.peer)
+        if in_use is not None and not tf.agree(in_use.transform, f.transform, REFIT_AGREE):
+            continue  # a fit that contradicts the link in use (heard, composed or own) is not believed
         had = frames.own.get(f.peer)
-        if had is not None:  # a refit: kept only when it agrees with the link and rests on more
-            if had.inliers >= f.inliers or not tf.agree(had.transform, f.transform, REFIT_AGREE):
-                continue
+        if had is not None and (had.inliers >= f.inliers or had.score >= f.score):
+            continue  # a refit must rest on more sightings, and fit them better, than the link
         else:
             log.append(
                 (

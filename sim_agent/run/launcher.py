@@ -38,6 +38,7 @@ from agent.maps.loader import load_map
 from agent.ports import Visualizer
 from agent.protocol import keys
 from agent.runtime import map_path_for, save_team_map
+from agent.tools import certs
 from agent.transport.session import ZenohFlags, open_session
 from agent.types import RobotId, Role
 from agent.viz.sink import DEFAULT_VIEWER_URL, RerunSink, open_recording, viewer_executable
@@ -138,6 +139,17 @@ def preflight(config: Config, args: argparse.Namespace) -> None:
             "apply; to play over a network run 'pe-agent --sim --world-only -l ...' and "
             "'pe-agent --sim --role R --id N -e ...' (--cfg and --zenoh-config are passed on)"
         )
+    if getattr(args, "tls", False):
+        if not whole:
+            raise ConfigError("--tls makes throw-away certificates for a whole game: drop --lockstep, "
+                              "--world-only and --role (give those --zenoh-config FILE)")
+        if args.zenoh_config:
+            raise ConfigError("--tls writes each process's Zenoh config: drop --zenoh-config")
+        try:
+            import cryptography  # noqa: F401
+        except ImportError:
+            raise ConfigError("--tls needs the 'cryptography' package: "
+                              "pip install 'pe-agent[field]'") from None
     if not args.lockstep:
         ZenohFlags.from_args(args).config(config.zenoh)  # a ZenohSetupError naming the flag or key
 
@@ -299,7 +311,7 @@ def _wait_for_robots(server: Any, args: argparse.Namespace, stop: threading.Even
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     missing = expected
     while not stop.is_set() and time.monotonic() < deadline:
-        missing = server.wait_for_robots(min(WAIT_REPORT_S, max(0.1, deadline - time.monotonic())))
+        missing = server.wait_for_robots(min(WAIT_REPORT_S, max(0.1, deadline - time.monotonic())), stop)
         if not missing:
             return set()
         up = sorted(expected - missing)
@@ -341,6 +353,7 @@ def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str
         "--map", config.game.map,
         "--seed", str(config.sim.seed),
         "--pursuers", str(config.sim.pursuers),
+        "--evaders", str(config.game.evaders),
         "--max-time", str(config.game.max_time_s),
         "--speed", str(config.sim.speed),
         "--localization", args.localization,
@@ -354,6 +367,8 @@ def _child_args(args: argparse.Namespace, config: Config, game: str) -> list[str
     ]  # fmt: skip
     if config.game.prior_map is not None:
         out += ["--prior-map", config.game.prior_map]
+    if config.game.unknown_starts:
+        out.append("--unknown-starts")
     out += ["--explore-target", repr(config.game.explore_target)]
     if args.config:
         out += ["--config", str(args.config)]
@@ -374,7 +389,8 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
     config = replace(config, game=replace(config.game, game_id=game))
     team = scenario.game_team(config)  # no evader process in an exploration-only game
     port = _free_port()
-    seed_ep = f"tcp/127.0.0.1:{port}"
+    scheme = "tls" if getattr(args, "tls", False) else "tcp"  # --tls: mutual TLS + the team's ACL
+    seed_ep = f"{scheme}/127.0.0.1:{port}"
     common = _child_args(args, config, game)
     exe = [sys.executable, "-m", "agent.cli"]
     stop = _stop_on_signals()
@@ -394,19 +410,29 @@ def run_game(config: Config, args: argparse.Namespace) -> int:
         parts.mkdir()
         viewer_args = ["--save", str(parts / f"{args.save.stem}.rrd")]
     result_path = scratch / "result.json"
+    # --tls: throw-away certificates and one Zenoh config per process, in the private scratch
+    tls = certs.sim_tls(scratch / "tls", [certs.robot_name(r.role.value, r.number) for r in team]) \
+        if scheme == "tls" else {}
+
+    def own(rid: RobotId | None) -> list[str]:
+        """A child's own Zenoh config with --tls (the world's for None)."""
+        name = certs.REFEREE if rid is None else certs.robot_name(rid.role.value, rid.number)
+        return ["--zenoh-config", str(tls[name])] if tls else []
+
     procs: dict[str, subprocess.Popen[bytes]] = {}
     final: str | None = None
     try:
         world = ["--world-only", "--listen", seed_ep, "--result-json", str(result_path)]
-        procs["world"] = subprocess.Popen([*exe, *common, *world, *viewer_args])
+        procs["world"] = subprocess.Popen([*exe, *common, *world, *viewer_args, *own(None)])
         for rid in team:
             cmd = [*exe, *common, "--role", rid.role.value, "--id", str(rid.number), "--connect", seed_ep,
-                   "--listen", "tcp/127.0.0.1:0", *viewer_args]
+                   "--listen", f"{scheme}/127.0.0.1:0", *viewer_args, *own(rid)]
             if args.save_map is not None and rid.role is Role.PURSUER:
                 cmd += ["--save-map", str(map_path_for(args.save_map, rid, several=True))]
             procs[str(rid)] = subprocess.Popen(cmd)
         _say(args, f"pe-agent: game {game}: world + {len(procs) - 1} agents on {seed_ep}")
-        final = _watch(config, args, seed_ep, procs, stop, result_path)
+        watcher = str(tls[certs.OPERATOR]) if tls else None
+        final = _watch(config, args, seed_ep, procs, stop, result_path, watcher)
     finally:
         if stop.is_set():  # pass the interrupt on: each agent stops its robot and exits
             for p in procs.values():
@@ -438,12 +464,14 @@ def _watch(
     procs: dict[str, subprocess.Popen[bytes]],
     stop: threading.Event,
     result_path: Path,
+    zenoh_config: str | None = None,
 ) -> str | None:
-    """Follow the world's status until it reports a result (returned as JSON text)."""
+    """Follow the world's status until it reports a result (returned as JSON text);
+    ``zenoh_config`` replaces ``--zenoh-config`` (the launcher's own with ``--tls``)."""
     import zenoh
 
     flags = ZenohFlags(connect=(seed_ep,), no_multicast_scouting=True, cfg=tuple(args.cfg),
-                       config_file=args.zenoh_config)
+                       config_file=zenoh_config or args.zenoh_config)
     session = open_session(config.zenoh, flags)
     latest: dict[str, Any] = {}
     got = threading.Event()
