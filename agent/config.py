@@ -56,7 +56,10 @@ LOCALIZATIONS = tuple(loc.value for loc in Localization)
 SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on an emulated robot
 SIM_LASERS = ("sim", "mobilesim", "sick")  # simulated, MobileSim's laser over P2OS, emulated SICK LMS
 EVADER_SENSING = ("laser", "team")  # the evader's own laser tracks, or the pursuers' shared states
+# unknown starts: how a pursuer finds a teammate's frame (its own evidence; heard links count too)
+FRAME_SOURCES = ("map+rendezvous", "map", "rendezvous")
 SIM_DETECTORS = ("oracle", "camera")  # the world's detector model, or rendered images + marker detection
+MULTI_POLICIES = ("assign", "union")  # several evaders: Hungarian assignment, or the policy on the union
 # What the drivers accept (agent.drivers.sick_lms / ptz_camera; tests/drivers/test_robot_config.py checks
 # they agree, so loading a config never imports pyserial or OpenCV).
 LMS_BAUDS = (9600, 19200, 38400, 500000)  # 38400 is the RS-232 maximum; 500000 needs RS-422
@@ -127,6 +130,20 @@ class GameConfig:
     # pursuer in its own frame, and the team's frames are found by map registration and
     # rendezvous before maps, poses and sightings are shared (agent.coordination.team_frames)
     unknown_starts: bool = False
+    # unknown starts: the evidence a pursuer links frames by: map registration, rendezvous
+    # (seeing the teammate move), or both (the default)
+    frame_sources: str = "map+rendezvous"
+    # several evaders (issue 18): how many (evader/0..n-1), and each one's marker hue (OpenCV
+    # hue 0-179, the band +-marker_hue_band around it; evader k wears marker_hues[k]). Yellow
+    # first (the paper's marker), then hues apart from it, the posters' oranges and the
+    # people's shirts (magenta, cyan, blue)
+    evaders: int = 1
+    marker_hues: tuple[int, ...] = (27, 150, 85, 120)
+    marker_hue_band: int = 7
+    # with several evaders, how the team splits: "assign" (Hungarian on travel time, each
+    # evader's sub-team plays game.policy on its belief, the rest search the union) or "union"
+    # (game.policy on the belief that some evader is in a cell, as for one evader)
+    multi_policy: str = "assign"
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,6 +259,9 @@ def _key_types(cls: type) -> dict[str, tuple[type, ...]]:
 
 
 def _accepts(kind: type, value: Any) -> bool:
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) is tuple and len(args) == 2 and args[1] is Ellipsis:  # tuple[int, ...]
+        return isinstance(value, (list, tuple)) and all(_accepts(args[0], v) for v in value)
     if typing.get_origin(kind) is tuple:  # a fixed-length tuple of floats: a TOML array
         n = len(typing.get_args(kind))
         return isinstance(value, (list, tuple)) and len(value) == n and all(_accepts(float, v) for v in value)
@@ -262,7 +282,10 @@ def _build(cls: type, table: dict[str, Any], where: str) -> Any:
         if kind is None:
             expected = " or ".join(t.__name__ for t in known[key])
             raise ConfigError(f"{where}.{key}: expected {expected}, got {value!r}")
-        if typing.get_origin(kind) is tuple:
+        args = typing.get_args(kind)
+        if typing.get_origin(kind) is tuple and len(args) == 2 and args[1] is Ellipsis:
+            value = tuple(args[0](v) for v in value)
+        elif typing.get_origin(kind) is tuple:
             value = tuple(float(v) for v in value)
         kwargs[key] = float(value) if kind is float else value
     return cls(**kwargs)
@@ -330,6 +353,13 @@ def _camera_checks(c: CameraConfig) -> list[tuple[bool, str]]:
     ]
 
 
+def _hues_apart(hues: tuple[int, ...], band: int) -> bool:
+    """Whether the hue bands are valid and pairwise apart (hue is circular, 180 a turn)."""
+    if band < 0 or any(not 0 <= h <= 179 for h in hues):
+        return False
+    return all(min(abs(a - b), 180 - abs(a - b)) > 2 * band for i, a in enumerate(hues) for b in hues[i + 1:])
+
+
 def validate(cfg: Config) -> Config:
     """Check ranges that would make a game meaningless, or that a driver cannot do; returns
     ``cfg`` unchanged."""
@@ -364,7 +394,18 @@ def validate(cfg: Config) -> Config:
             "game.unknown_starts: the evader must sense with its own laser (evader_sensing = laser,"
             " not the smart evader): the pursuers' shared poses are in frames it cannot place",
         ),
+        (
+            g.frame_sources in FRAME_SOURCES,
+            f"game.frame_sources must be one of {', '.join(FRAME_SOURCES)}",
+        ),
         (s.pursuers >= 1, "sim.pursuers must be at least 1"),
+        (
+            1 <= g.evaders <= len(g.marker_hues),
+            f"game.evaders = {g.evaders}: 1 to len(game.marker_hues) = {len(g.marker_hues)} (one hue each)",
+        ),
+        (_hues_apart(g.marker_hues, g.marker_hue_band), "game.marker_hues must be in 0..179 and their"
+         " bands (+-game.marker_hue_band) must not overlap: the detector tells evaders apart by hue"),
+        (g.multi_policy in MULTI_POLICIES, f"game.multi_policy must be one of {', '.join(MULTI_POLICIES)}"),
         (s.laser_beams >= 2, "sim.laser_beams must be at least 2"),
         (s.speed > 0, "sim.speed must be positive"),
         (

@@ -68,10 +68,11 @@ def fold_frames(
     if frames.known or state.ctx.me.role is not Role.PURSUER:
         return state, []
     me = state.ctx.me
+    by_map = "map" in state.ctx.config.game.frame_sources
     candidates = dict(state.merge_candidates)
     tried = dict(state.merge_tried_s)
     own_map = state.own_map
-    if own_map is not None and _known_cells(own_map) >= cfg.min_known_cells:
+    if by_map and own_map is not None and _known_cells(own_map) >= cfg.min_known_cells:
         due = [
             r
             for r, m in sorted(frames.held_maps.items())
@@ -131,6 +132,8 @@ def fold_rendezvous(
     map registration of it disagrees (then neither is trusted yet)."""
     frames = state.frames
     if frames.known or state.ctx.me.role is not Role.PURSUER or state.pose is None or state.scan is None:
+        return state
+    if "rendezvous" not in state.ctx.config.game.frame_sources:
         return state
     # teammates not placed by this robot's own map registration: seen ones link or refine
     open_ = {

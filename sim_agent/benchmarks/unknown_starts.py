@@ -1,9 +1,11 @@
 """Unknown-start games (issue 15): ``python -m sim_agent.benchmarks.unknown_starts``.
 
 Seeded lock-step games on blank maps with SLAM, improved global-max, 2 pursuers against the
-default evader, each seed played twice: with known start poses (one team frame) and with
-unknown ones (``game.unknown_starts``: each pursuer in its own frame until map registration
-or rendezvous links the frames). Same seed, same start poses and evader in both.
+default evader, each seed played in every mode of ``--modes``: known start poses (one team
+frame), unknown ones (``game.unknown_starts``: each pursuer in its own frame until map
+registration or rendezvous links the frames), and unknown ones linked by map registration
+only or by rendezvous only (``game.frame_sources``). Same seed, same start poses and evader in
+every mode.
 
 Per map and mode: capture rate, median capture time with its 95 % bootstrap interval (a game
 without capture counts as the time limit), robot-robot contacts; for unknown starts also the
@@ -37,12 +39,22 @@ GOOD_M, GOOD_DEG = 0.2, 3.0  # the issue's bound on an accepted transform's erro
 Row = dict[str, Any]
 
 
-def play(map_spec: str, unknown: bool, seed: int, max_time_s: float) -> Row:
+MODES = {
+    "known": (False, "map+rendezvous"),
+    "unknown": (True, "map+rendezvous"),
+    "unknown-map": (True, "map"),
+    "unknown-rendezvous": (True, "rendezvous"),
+}
+"""Mode -> (game.unknown_starts, game.frame_sources)."""
+
+
+def play(map_spec: str, mode: str, seed: int, max_time_s: float) -> Row:
     """One lock-step game with SLAM on a blank map; the fields the table needs."""
+    unknown, sources = MODES[mode]
     config = load_config(
         None,
         sim={"seed": seed},
-        game={"map": map_spec, "unknown_starts": unknown, "max_time_s": max_time_s},
+        game={"map": map_spec, "unknown_starts": unknown, "frame_sources": sources, "max_time_s": max_time_s},
     )
     r = LockstepGame(config, localization="slam").run()
     times = list(r.merge_time_s.values())
@@ -50,7 +62,7 @@ def play(map_spec: str, unknown: bool, seed: int, max_time_s: float) -> Row:
     errs_deg = [e for e in r.merge_error_deg.values() if e is not None]
     return {
         "map": _short(map_spec),
-        "mode": "unknown" if unknown else "known",
+        "mode": mode,
         "seed": seed,
         "captured": r.captured,
         "capture_time_s": r.capture_time_s,
@@ -83,11 +95,11 @@ def summarise(rows: list[Row], max_time_s: float) -> Row:
         "ci95_lo_s": round(lo, 1),
         "ci95_hi_s": round(hi, 1),
         "contacts": sum(r["contacts"] for r in rows),
-        "merged_share": round(len(merged) / len(rows), 3) if rows[0]["mode"] == "unknown" else "",
+        "merged_share": round(len(merged) / len(rows), 3) if rows[0]["mode"] != "known" else "",
         "median_merge_s": round(float(np.median(mt)), 1) if len(mt) else "",
         "worst_error_m": round(max(em), 3) if em else "",
         "worst_error_deg": round(max(ed), 2) if ed else "",
-        "links_off": bad if rows[0]["mode"] == "unknown" else "",
+        "links_off": bad if rows[0]["mode"] != "known" else "",
     }
 
 
@@ -101,7 +113,12 @@ def _plot(path: Path, groups: dict[tuple[str, str], list[Row]], max_time_s: floa
     maps = sorted({m for m, _ in groups})
     fig, axes = plt.subplots(1, len(maps), figsize=(4.2 * len(maps), 3.4), squeeze=False)
     for ax, m in zip(axes[0], maps, strict=True):
-        for mode, style in (("known", "--"), ("unknown", "-")):
+        for mode, style in (
+            ("known", "--"),
+            ("unknown", "-"),
+            ("unknown-map", ":"),
+            ("unknown-rendezvous", "-."),
+        ):
             rows = groups.get((m, mode), [])
             if not rows:
                 continue
@@ -126,6 +143,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seeds", type=int, default=10, help="seeds per map and mode (default 10)")
     p.add_argument("--max-time", type=float, default=MAX_TIME_S, help="time limit per game (s)")
+    p.add_argument(
+        "--modes",
+        nargs="+",
+        choices=list(MODES),
+        default=list(MODES),
+        help="known starts, unknown with both link sources, map registration only, rendezvous only",
+    )
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks"), help="output folder")
     executor.add_arguments(p)
     args = p.parse_args(argv)
