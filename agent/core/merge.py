@@ -36,7 +36,7 @@ Log = list[tuple[LogLevel, str]]
 class MergeConfig:
     """When a pursuer tries to register a teammate's map, and what it takes to accept."""
 
-    register_s: float = 4.0  # per teammate: maps change every 2 s; registration costs ~0.1 s
+    register_s: float = 4.0  # per teammate: maps change every 2 s; a registration costs 0.13-0.2 s (CPU)
     min_known_cells: int = 4000  # ~10 m^2 at 5 cm: less than a room says nothing unique
     confirmations: int = 2  # registrations on different maps that must agree before a link
 

@@ -159,14 +159,13 @@ def main(argv: list[str] | None = None) -> int:
     jobs = []
     for m in args.maps:
         spec = m if m in BUILTIN_MAPS else str(_data_dir() / m)
-        for unknown in (False, True):
+        for mode in args.modes:
             for seed in range(args.seeds):
-                mode = "unknown" if unknown else "known"
                 jobs.append(
                     executor.Job(
                         (m, mode, seed),
                         play,
-                        (spec, unknown, seed, args.max_time),
+                        (spec, mode, seed, args.max_time),
                         f"{_short(m)} {mode} seed {seed}",
                     )
                 )

@@ -4,17 +4,19 @@ translation, a correlative search at full resolution, then the shared verificati
 Why this method for our maps: they are built from line-rich indoor laser scans, where a few
 wall directions dominate. The histogram of wall directions (the gradient orientation of the
 occupied cells, modulo 180 deg: a Hough spectrum in all but name, Carpin 2008) turns rotation
-into a 1-D circular correlation, translation-free; its few peaks (two for a Manhattan
-building, each tried at +0 and +180 deg) leave a handful of rotations. For each, one FFT
+into a 1-D circular correlation, translation-free; its few peaks, each tried at +0, 90, 180
+and 270 deg (a wall has two sides, and a rectangular building two directions that swap roles
+between partial maps), leave a handful of rotations. For each, one FFT
 cross-correlation of coarse (0.2 m) images gives every translation at once, scored by walls on
 walls minus walls on free space and free space on walls: the same consistency the verification
 asks for, so the peaks it finds are the ones verification would accept. The best few
 hypotheses are refined by a correlative search of B's sampled wall and free cells in A's
 likelihood field (Olson 2009's correlative matching, at full resolution about the B centroid),
-and a distinct second hypothesis nearly as good (a symmetric alias: a corridor seen from both
-ends) rejects the pair: a wrong merge is far worse than a late one. Features on binary grid
-images (the baseline) repeat along straight walls and at identical door frames; the spectrum
-and the correlation use all the walls instead of a few corners.
+and a distinct second hypothesis that also verifies and is nearly as good (a symmetric or
+periodic alias: a corridor seen from both ends, a row of identical offices) rejects the pair:
+a wrong merge is far worse than a late one. Features on binary grid images (the baseline)
+repeat along straight walls and at identical door frames; the spectrum and the correlation use
+all the walls instead of a few corners.
 """
 
 from __future__ import annotations
@@ -268,11 +270,16 @@ def register_ours(a: Prepared, b: Prepared, config: RegistrationConfig) -> Regis
     v = verify(a, b, best, config)
     if not v.accepted:
         return Registration(None, v.score, v.overlap_cells, False, v.reason)
+    top = refined[0].score
     for h in refined[1:]:
-        if refined[0].score <= 0.0 or h.score < config.ambiguity_ratio * refined[0].score:
+        if top <= 0.0 or h.score < config.alias_ratio * top:
             break
         other = field.transform(h)
         dm, dth = transform_error(other, best, cx, cy)
-        if (dm > config.distinct_m or dth > config.distinct_rad) and verify(a, b, other, config).accepted:
+        if dm <= config.distinct_m and dth <= config.distinct_rad:
+            continue
+        w = verify(a, b, other, config)
+        if w.accepted and (h.score >= config.ambiguity_ratio * top
+                           or w.score >= v.score - config.alias_score_margin):
             return Registration(None, v.score, v.overlap_cells, False, "ambiguous")
     return Registration(best, v.score, v.overlap_cells, True, "accepted")
