@@ -296,6 +296,9 @@ class MobileSimLaser:
     resolution (SIM_LRF_SET_FOV_START/END, SIM_LRF_SET_RES) and enables the stream
     (SIM_LRF_ENABLE 1 for 0x60 packets, 2 for 0x61). Readings are assembled into one
     :class:`LaserScan` per scan; beams at or beyond ``max_range_m`` are flagged NO_RETURN.
+    While the session is up, no complete scan for ``stale_after_s`` (on the connection's clock)
+    is a fault at once: the robot must not drive on an old clearance (MobileSim sends a scan
+    every 100 ms cycle).
     """
 
     def __init__(
@@ -308,6 +311,7 @@ class MobileSimLaser:
         max_range_m: float = 32.767,
         mount: Pose2 = P2DX_LASER_MOUNT,
         queue_size: int = 16,
+        stale_after_s: float = 0.3,
     ) -> None:
         if not 0.0 < resolution_deg <= fov_deg <= 360.0:
             raise ValueError("need 0 < resolution_deg <= fov_deg <= 360")
@@ -322,6 +326,8 @@ class MobileSimLaser:
         self._parts: list[int] | None = None
         self._next = 0
         self._closed = False
+        self._stale_after_s = stale_after_s
+        self._fresh_until = math.inf  # connection time after which the newest scan is stale
         self.incomplete_scans = 0
         self._removers = [
             connection.subscribe((PacketType.SIM_LASER, PacketType.SIM_LASER_EXT), self._on_chunk),
@@ -330,7 +336,12 @@ class MobileSimLaser:
 
     @property
     def fault(self) -> str | None:
-        return "closed" if self._closed else self._conn.fault
+        if self._closed:
+            return "closed"
+        fault = self._conn.fault
+        if fault is None and (late := self._conn.now() - self._fresh_until) > 0.0:
+            return f"stale laser: no scan for {late + self._stale_after_s:.2f} s"
+        return fault
 
     def poll(self) -> list[LaserScan]:
         """Complete scans since the last poll, oldest first; never blocks."""
@@ -351,6 +362,7 @@ class MobileSimLaser:
     def _on_session(self) -> None:
         with self._lock:
             self._parts = None
+        self._fresh_until = self._conn.now() + self._stale_after_s  # the first scan is due
         half = self._fov_deg / 2.0
         self._conn.send(
             command(Cmd.SIM_LRF_SET_FOV_START, round(-half))
@@ -376,6 +388,7 @@ class MobileSimLaser:
                 return
             ranges_mm, self._parts = self._parts[: chunk.total], None
         self._queue.append(self._scan(ranges_mm, stamp_s))
+        self._fresh_until = self._conn.now() + self._stale_after_s
 
     def _scan(self, ranges_mm: list[int], stamp_s: float) -> LaserScan:
         ranges = np.asarray(ranges_mm, dtype=np.float64) / 1000.0

@@ -39,6 +39,7 @@ from agent.wire.p2os import (
     decode_sync2,
     is_sip_type,
 )
+from agent.wire.p2os_sip import robot_packet_fits
 
 log = logging.getLogger(__name__)
 
@@ -147,7 +148,7 @@ class P2osConnection:
         self._closed = False
         self._fault: str | None = "not connected"
         self._link_error: str | None = None
-        self._reader = PacketReader()
+        self._reader = PacketReader(robot_packet_fits)  # a frame must fit its type's layout
         self._last_rx = 0.0
         self._last_tx = 0.0
         self._handlers: dict[int, list[PacketHandler]] = {}
@@ -177,7 +178,7 @@ class P2osConnection:
 
     @property
     def reader(self) -> PacketReader:
-        """Framing statistics (bad checksums, bad lengths, dropped bytes) of the current port."""
+        """Framing statistics (bad checksums, lengths and layouts, dropped bytes) of the current port."""
         return self._reader
 
     def connect(self) -> RobotIdentity:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import ClassVar
@@ -35,6 +36,11 @@ from agent.wire.vcc4 import (
 from agent.wire.visca import EVI_D30, ViscaError, ViscaModel, ViscaReplyKind
 
 log = logging.getLogger(__name__)
+
+VISCA_MAX_REPLY = 16
+"""Longest VISCA packet (bytes, header and terminator included)."""
+VCC4_MAX_REPLY = 14
+"""Longest VC-C4 answer (bytes, ``FE`` to ``EF``)."""
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:
@@ -62,6 +68,37 @@ def robot_tilt_to_camera_deg(tilt_rad: float, inverted: bool = False) -> float:
     """Agent tilt (rad, up-positive) → camera tilt (deg); an upside-down mount flips it."""
     deg = math.degrees(tilt_rad)
     return -deg if inverted else deg
+
+
+def split_resync(
+    buffer: bytes,
+    end_byte: int,
+    starts: Callable[[int], bool],
+    valid: Callable[[bytes], bool],
+    max_len: int,
+) -> tuple[list[bytes], bytes]:
+    """Cut a reply stream into packets ending in ``end_byte``, resynchronising after garbage.
+
+    A packet is taken from the last byte that ``starts`` one and makes a packet ``valid``
+    (only the last ``max_len`` bytes before a terminator are tried, so noise stays linear), so
+    garbage before a reply (a stray byte, the head of a cut reply) does not swallow the reply.
+    When nothing there is valid the packet from the first start byte (or the bytes before the
+    terminator) is still returned, for the caller to log as malformed. The unfinished rest
+    keeps at most ``max_len - 1`` bytes, from its first start byte. Returns (packets, rest).
+    """
+    packets: list[bytes] = []
+    pos = 0
+    while (end := buffer.find(bytes((end_byte,)), pos)) >= 0:
+        lo = max(pos, end + 1 - max_len)
+        candidates = [k for k in range(lo, end) if starts(buffer[k])]
+        pick = next((k for k in reversed(candidates) if valid(buffer[k : end + 1])), None)
+        if pick is None:
+            pick = candidates[0] if candidates else lo
+        packets.append(bytes(buffer[pick : end + 1]))
+        pos = end + 1
+    lo = max(pos, len(buffer) - max_len + 1)
+    first = next((k for k in range(lo, len(buffer)) if starts(buffer[k])), len(buffer))
+    return packets, bytes(buffer[first:])
 
 
 @dataclass(frozen=True, slots=True)
@@ -333,7 +370,14 @@ class ViscaPtz(PtzUnit):
         ]
 
     def split(self, buffer: bytes) -> tuple[list[bytes], bytes]:
-        return visca.split_visca_stream(buffer)
+        """``FF``-terminated replies, each from its header byte (bit 7 set) on."""
+        return split_resync(
+            buffer,
+            visca.VISCA_TERMINATOR,
+            lambda b: b & 0x80 != 0,
+            lambda p: visca.parse_visca_reply(p) is not None,
+            VISCA_MAX_REPLY,
+        )
 
     def answer(self, packet: bytes) -> Answer | None:
         reply = visca.parse_visca_reply(packet)
@@ -427,7 +471,10 @@ class Vcc4Ptz(PtzUnit):
         ]
 
     def split(self, buffer: bytes) -> tuple[list[bytes], bytes]:
-        return vcc4.split_vcc4_stream(buffer)
+        """``FE … EF`` answers, each from its ``FE`` on."""
+        return split_resync(
+            buffer, 0xEF, lambda b: b == 0xFE, lambda p: vcc4.parse_vcc4_reply(p) is not None, VCC4_MAX_REPLY
+        )
 
     def answer(self, packet: bytes) -> Answer | None:
         reply = vcc4.parse_vcc4_reply(packet)

@@ -28,6 +28,7 @@ from agent.ports import DriverError, ProtocolError
 from agent.types import BeamFlag, LaserScan, Pose2
 from agent.wire.sick_lms import (
     BAUD_MODES,
+    MIRROR_HZ,
     PASSWORD,
     POWER_ON_BAUD,
     RANGE_MODES,
@@ -60,7 +61,10 @@ class SickLmsConfig:
     sensor pose on the robot. Timeouts are seconds: ``reply_timeout_s`` for ordinary replies
     and each baud probe, ``mode_timeout_s`` for mode changes, ``config_timeout_s`` for
     configuration writes, ``scan_timeout_s`` the longest gap between scans before the sensor
-    counts as silent, ``settle_s`` the pause after a baud change, ``retry_delay_s`` the pause
+    counts as silent and is re-initialised, ``stale_after_s`` the gap after which the last scan
+    is too old to drive on (:attr:`SickLmsDriver.fault` says so at once, so the safety gate
+    stops the robot; stretched to ``stale_periods`` scan periods on a line too slow for it),
+    ``settle_s`` the pause after a baud change, ``retry_delay_s`` the pause
     between recovery attempts.
     """
 
@@ -77,6 +81,8 @@ class SickLmsConfig:
     mode_timeout_s: float = 3.0
     config_timeout_s: float = 15.0
     scan_timeout_s: float = 2.0
+    stale_after_s: float = 0.3  # 0.3 s blind at 0.75 m/s is 0.23 m, inside the stop clearance
+    stale_periods: float = 1.5  # a slow line (9600 baud: 0.77 s a scan) must not fault every scan
     settle_s: float = 0.25
     retry_delay_s: float = 1.0
     tries: int = 3
@@ -99,6 +105,19 @@ class SickLmsConfig:
     @property
     def variant(self) -> Variant:
         return Variant(self.fov_deg, round(self.resolution_deg * 100))
+
+    @property
+    def scan_period_s(self) -> float:
+        """Seconds between complete scans in continuous output: the mirror's revolutions or the
+        telegram's time on the line at ``baud``, whichever is longer."""
+        variant = self.variant
+        telegram_bytes = 2 * variant.values + 10  # header, reply code, count word, status, CRC
+        return max(variant.revolutions / MIRROR_HZ, wire_time_s(telegram_bytes, self.baud))
+
+    @property
+    def stale_s(self) -> float:
+        """Age (s) of the newest scan beyond which the driver reports a stale laser."""
+        return max(self.stale_after_s, self.stale_periods * self.scan_period_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,6 +186,7 @@ class SickLmsDriver:
         self._link_baud = POWER_ON_BAUD
         self._counts = {"scans": 0, "dropped": 0, "decode": 0, "init": 0}
         self._last_stamp = -math.inf
+        self._fresh_until = math.inf  # time.monotonic() after which the newest scan is stale
         self._link: SerialLink | None = SerialLink(open_port(config.port))
         self._thread = threading.Thread(target=self._run, name=f"sick-lms {config.port}", daemon=True)
         self._thread.start()
@@ -175,8 +195,17 @@ class SickLmsDriver:
 
     @property
     def fault(self) -> str | None:
-        """None while scans stream; otherwise what is wrong and what the driver is doing."""
-        return self._fault
+        """None while scans stream; otherwise what is wrong and what the driver is doing.
+
+        While streaming, a gap of :attr:`SickLmsConfig.stale_s` since the last scan is a fault
+        at once (the reader thread only re-initialises after ``scan_timeout_s``): the robot
+        must not drive on an old clearance.
+        """
+        fault = self._fault
+        if fault is None and time.monotonic() > self._fresh_until:
+            late = time.monotonic() - self._fresh_until + self._cfg.stale_s
+            return f"stale laser: no scan for {late:.2f} s"
+        return fault
 
     def poll(self) -> list[LaserScan]:
         """Scans received since the last poll, oldest first; never blocks."""
@@ -217,9 +246,18 @@ class SickLmsDriver:
         return self._baud
 
     def wait_ready(self, timeout_s: float) -> None:
-        """Block until scans stream; after ``timeout_s`` raise the fault as a DriverError."""
-        if not self._streaming.wait(timeout_s):
-            raise self._fault_type(f"LMS on {self._cfg.port} not streaming: {self._fault}")
+        """Block until fresh scans stream; after ``timeout_s`` raise the fault as a DriverError.
+
+        A stale stream is not ready: the reader thread is about to find out why it went quiet.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if self._streaming.wait(max(0.0, remaining)) and self.fault is None:
+                return
+            if remaining <= 0:
+                raise self._fault_type(f"LMS on {self._cfg.port} not streaming: {self.fault}")
+            time.sleep(min(0.01, max(0.0, remaining)))
 
     def stats(self) -> DriverStats:
         c = self._counts
@@ -478,6 +516,7 @@ class SickLmsDriver:
 
     def _stream(self) -> None:
         cfg = self._cfg
+        self._fresh_until = time.monotonic() + cfg.stale_s  # the first scan is due
         self._set_fault(None)
         self._streaming.set()
         log.info("LMS on %s streaming at %d baud", cfg.port, self._link_baud)
@@ -499,7 +538,9 @@ class SickLmsDriver:
                 stamp = max(t_rx - wire_time_s(size, self._link_baud), self._last_stamp + 1e-6)
                 self._last_stamp = stamp
                 self._push(self._laser_scan(scan, stamp))
-                deadline = time.monotonic() + cfg.scan_timeout_s
+                now = time.monotonic()
+                self._fresh_until = now + cfg.stale_s
+                deadline = now + cfg.scan_timeout_s
             elif tel.command == Reply.POWER_UP and tel.address is not None:
                 self._baud = self._link_baud
                 raise _SensorRestarted("LMS power-cycled (power-up telegram); re-initialising")

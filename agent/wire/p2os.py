@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
 from types import MappingProxyType
@@ -44,6 +44,10 @@ ARG_STR = 0x2B
 """Argument type byte: a length byte then that many raw bytes (no terminator)."""
 
 INT_ARG_LIMIT = 32767
+"""Largest positive int argument (ARIA's ``comInt`` takes a signed 16-bit value)."""
+NEG_INT_ARG_LIMIT = 32768
+"""Largest negative magnitude: ``1B 00 80`` carries -32768 (sign in the type byte, magnitude
+in the word), as ARIA sends it."""
 
 
 class Cmd(IntEnum):
@@ -178,9 +182,10 @@ def build_packet(payload: bytes) -> bytes:
 def encode_int_arg(value: int) -> bytes:
     """Sign-and-magnitude integer argument: ``3B lo hi`` (>= 0) or ``1B lo hi`` (< 0).
 
-    The value is clamped to +-32767, the range both the firmware and MobileSim decode safely.
+    The value is clamped to -32768..32767, a signed 16-bit value as ARIA's ``comInt`` takes it:
+    -32768 goes out as ``1B 00 80`` (magnitude 32768), not clamped to -32767.
     """
-    v = max(-INT_ARG_LIMIT, min(INT_ARG_LIMIT, int(value)))
+    v = max(-NEG_INT_ARG_LIMIT, min(INT_ARG_LIMIT, int(value)))
     return bytes((ARG_NEGINT if v < 0 else ARG_INT,)) + abs(v).to_bytes(2, "little")
 
 
@@ -198,7 +203,7 @@ def command(number: int, arg: int | bytes | str | None = None) -> bytes:
     Args:
         number: command number 0-255 (see :class:`Cmd`).
         arg: None for a bare command; an int for the 0x3B/0x1B sign-and-magnitude form (clamped
-            to +-32767); bytes or str for a 0x2B length-prefixed block (TTY2/TTY3 carry the PTZ
+            to -32768..32767); bytes or str for a 0x2B length-prefixed block (TTY2/TTY3 carry the PTZ
             camera's bytes to the AUX ports this way).
 
     Raises:
@@ -241,20 +246,30 @@ class PacketReader:
 
     Hunts for ``FA FB`` byte by byte, rejects byte counts outside 3..200 and bad checksums
     (counting each) and resumes hunting one byte after the rejected header, so a valid packet
-    that starts inside a corrupt one is still found. Never raises; holds at most one partial
-    packet between calls.
+    that starts inside a corrupt one is still found. ``accept``, when given, checks a payload
+    whose checksum matched against its type's layout (e.g. a SIP's length against its sonar
+    count): a dropped byte makes a frame run one byte into the next packet, and the 16-bit
+    checksum lets 1 in 65536 such frames through, which would swallow the real packet after
+    it; a frame ``accept`` refuses is counted in ``bad_layout`` and hunted past like a bad
+    checksum. Such a frame ends on the next packet's ``FA``, so after an accepted frame whose
+    last byte is ``FA`` the hunt resumes at that byte: whatever its layout, a frame that ran
+    into the next packet never swallows it. Never raises; holds at most one partial packet
+    (and a shared ``FA``) between calls.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, accept: Callable[[bytes], bool] | None = None) -> None:
         self._buf = bytearray()
+        self._accept = accept
         self.packets = 0
+        self.bad_layout = 0
         self.bad_length = 0
         self.bad_checksum = 0
         self.dropped_bytes = 0
 
     @property
     def buffered(self) -> int:
-        """Bytes held back waiting for the rest of a packet (never more than one packet)."""
+        """Bytes held back waiting for the rest of a packet (never more than one packet; after a
+        packet whose last byte is FA, that byte, which may start the next header)."""
         return len(self._buf)
 
     def reset(self) -> None:
@@ -293,9 +308,19 @@ class PacketReader:
                 self.dropped_bytes += 1
                 i += 1
                 continue
+            if self._accept is not None and not self._accept(payload):
+                self.bad_layout += 1
+                self.dropped_bytes += 1
+                i += 1
+                continue
             out.append(payload)
             self.packets += 1
             i = end
+            if buf[end - 1] == HEADER[0]:
+                # the frame's last byte may be the next header's first (a frame that ran into
+                # the next packet): hunt from it, so that packet is not swallowed
+                i = end - 1
+                self.dropped_bytes -= 1  # the hunt counts it again when it skips it
         del buf[:i]
         return out
 

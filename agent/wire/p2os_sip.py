@@ -281,3 +281,39 @@ class SipOdometry:
 def _wrap15(d: int) -> int:
     """A 15-bit counter difference mapped to [-16384, 16384)."""
     return ((d + 16384) % 32768) - 16384
+
+
+SIP_FIXED_BYTES = 20
+"""Payload bytes of a SIP up to and including its sonar count (type byte first)."""
+SIP_TAIL_SIZES: frozenset[int] = frozenset(
+    sum(field_size(kind) for _, kind in SIP_TAIL_FIELDS[:k]) for k in range(len(SIP_TAIL_FIELDS) + 1)
+)
+"""Lengths a SIP's tail can have: every firmware sends a prefix of :data:`SIP_TAIL_FIELDS`."""
+
+
+def robot_packet_fits(payload: bytes) -> bool:
+    """Whether a robot-to-host payload has a length its type allows (types of variable or
+    unknown layout always fit).
+
+    A SIP is its fixed part, 3 bytes per sonar reading it announces and a prefix of the known
+    tail (a longer tail, from firmware newer than the table, fits too); sync echoes 0 and 1 are
+    the type byte alone; a MobileSim laser chunk is its header and the readings it announces
+    (extended: 5 bytes each, then up to two trailing bytes). The reader uses this to refuse a
+    frame that a dropped byte ran into the next packet (see :class:`PacketReader`).
+    """
+    n = len(payload)
+    if n == 0:
+        return False
+    kind = payload[0]
+    if is_sip_type(kind):
+        if n < SIP_FIXED_BYTES:
+            return False
+        tail = n - SIP_FIXED_BYTES - 3 * payload[SIP_FIXED_BYTES - 1]
+        return tail in SIP_TAIL_SIZES or tail > max(SIP_TAIL_SIZES)
+    if kind in (PacketType.SYNC0, PacketType.SYNC1):
+        return n == 1
+    if kind == PacketType.SIM_LASER:
+        return n >= 12 and n == 12 + 2 * payload[11]
+    if kind == PacketType.SIM_LASER_EXT:
+        return n >= 6 and 0 <= n - 6 - 5 * payload[5] <= 2
+    return True

@@ -12,11 +12,16 @@ byte. Pure (no I/O); what the telegrams mean is in :mod:`agent.wire.sick_lms`.
 
 from __future__ import annotations
 
+import heapq
 import math
 import struct
+from array import array
 from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
 
 # --------------------------------------------------------------------------------------------
 # Protocol constants
@@ -50,6 +55,94 @@ def crc16(data: bytes) -> int:
         crc ^= b | (prev << 8)
         prev = b
     return crc
+
+
+# --------------------------------------------------------------------------------------------
+# Window CRCs in O(1): the CRC as a polynomial hash
+# --------------------------------------------------------------------------------------------
+# Each step of :func:`crc16` is ``crc = x*crc + (b + x^8 prev)`` in GF(2)[x] modulo
+# P = x^16 + x^15 + x^2 + 1 (0x8005 with the x^16 bit), so the CRC of bytes m_s..m_{e-1} is
+# sum x^(e-1-j) (1 + x^7) m_j + x^7 m_{e-1}: a polynomial rolling hash of u_j = m_j ^ (m_j << 7).
+# With the prefix R[k+1] = x R[k] + u_k kept for the reader's buffer, the hash of any window
+# is R[e] + x^(e-s) R[s], so a candidate telegram's CRC costs a few table look-ups instead of
+# a Python loop over its (up to 818) bytes; line noise full of STX bytes stays linear and cheap.
+
+_POLY: Final = 0x18005
+_PERIOD: Final = 32767
+"""Multiplicative order of x modulo P = (x + 1)(x^15 + x + 1), whose second factor is primitive."""
+
+
+def _powers(n: int) -> list[int]:
+    """x^k mod P for k = 0..n-1."""
+    out, r = [], 1
+    for _ in range(n):
+        out.append(r)
+        r <<= 1
+        if r & 0x10000:
+            r ^= _POLY
+    return out
+
+
+_X: Final = np.array(_powers(_PERIOD + 16), dtype=np.uint32)
+"""x^k mod P for k = 0 .. period + 15 (x^period = 1)."""
+
+
+def _mul_xk(a: NDArray[np.uint32], k: NDArray[np.int64]) -> NDArray[np.uint32]:
+    """a * x^k mod P elementwise (a < 2^16, k >= 0, both arrays or broadcastable)."""
+    k = k % _PERIOD
+    out = np.zeros(np.broadcast(a, k).shape, dtype=np.uint32)
+    for bit in range(16):
+        out ^= ((a >> np.uint32(bit)) & np.uint32(1)) * _X[k + bit]
+    return out
+
+
+_SHIFT_ROWS: Final = MAX_LEN + 4 + 1 + 8
+_SHIFT: Final[list[int]] = (
+    np.bitwise_xor.reduce(
+        ((np.arange(256, dtype=np.uint32)[None, :, None] >> np.arange(8, dtype=np.uint32)) & 1)
+        * _X[np.arange(_SHIFT_ROWS)[:, None, None] + np.arange(8)[None, None, :]],
+        axis=2,
+    )
+    .ravel()
+    .tolist()
+)
+"""_SHIFT[k * 256 + b] = x^k * b mod P, for windows up to a MAX_LEN telegram (k <= MAX_LEN + 12)."""
+
+_U: Final = [b ^ (b << 7) for b in range(256)]
+"""(1 + x^7) * b for a byte b (degree <= 14: no reduction needed)."""
+
+_VECTOR_MIN: Final = 256
+"""Chunks at least this long extend the prefix with numpy; shorter ones with a Python loop."""
+
+
+def _extend_prefix(prefix: array[int], data: bytes | bytearray) -> None:
+    """Append R[k+1] = x R[k] + u(data[k]) to ``prefix`` (which holds at least one value)."""
+    n = len(data)
+    if n < _VECTOR_MIN:
+        r = prefix[-1]
+        u = _U
+        for b in data:
+            r <<= 1
+            if r & 0x10000:
+                r ^= _POLY
+            r ^= u[b]
+            prefix.append(r)
+        return
+    m = np.frombuffer(bytes(data), dtype=np.uint8).astype(np.uint32)
+    j = np.arange(n, dtype=np.int64)
+    terms = _mul_xk(m ^ (m << np.uint32(7)), -j)  # x^-j u_j
+    sums = np.bitwise_xor.accumulate(terms)  # sum_{i<=j} x^-i u_i
+    start = np.full(n, prefix[-1], dtype=np.uint32)
+    values = _mul_xk(start, j + 1) ^ _mul_xk(sums, j)  # x^(j+1) R[0] + x^j sums[j]
+    prefix.frombytes(values.astype(np.uint16).tobytes())
+
+
+def _window_crc(prefix: array[int], buf: bytearray, start: int, stop: int) -> int:
+    """crc16(buf[start:stop]) from the prefix hash (stop - start <= MAX_LEN + 4)."""
+    rs = prefix[start]
+    k = (stop - start) << 8
+    h = prefix[stop] ^ _SHIFT[k | (rs & 0xFF)] ^ _SHIFT[k + 2048 | (rs >> 8)]
+    return h ^ (buf[stop - 1] << 7)
 
 
 def build_telegram(command: int, data: bytes = b"", address: int = 0) -> bytes:
@@ -117,9 +210,11 @@ class TelegramReader:
     def __init__(self, addresses: Collection[int] | None = None) -> None:
         self._addresses = None if addresses is None else frozenset(addresses)
         self._buf = bytearray()
+        self._prefix = array("H", (0,))  # rolling CRC hash: _prefix[k] covers _buf[:k] (see _window_crc)
         self._base = 0  # stream offset of _buf[0]
         self._seen = 0  # stream offset up to which STX bytes inside candidates were classified
-        self._waiting: dict[int, int] = {}  # incomplete inner candidate -> stream length it needs
+        # incomplete inner candidates as (stream length it needs, stream offset), a min-heap
+        self._waiting: list[tuple[int, int]] = []
         self._wake: float = 0  # while a candidate is pending: stream length worth looking at
         self.telegrams = 0
         self.foreign_telegrams = 0
@@ -132,6 +227,7 @@ class TelegramReader:
         self._base += len(self._buf)
         self._seen = self._base
         self._buf.clear()
+        self._prefix = array("H", (0,))
         self._waiting.clear()
         self._wake = 0
 
@@ -147,6 +243,7 @@ class TelegramReader:
         """Add received bytes; return the units completed by them, oldest first."""
         buf = self._buf
         buf += data
+        _extend_prefix(self._prefix, data)
         if self._wake > self._base + len(buf) and STX not in data:
             # a candidate is pending and these bytes neither complete it, nor any candidate
             # inside it, nor start a new one: nothing can change
@@ -173,7 +270,7 @@ class TelegramReader:
                 pos = end
             elif status == "short" and not self._valid_inside(buf, start):
                 # wait for more bytes: nothing changes before this many have arrived
-                self._wake = min(self._needs(buf, start), *self._waiting.values(), math.inf)
+                self._wake = min(self._needs(buf, start), self._waiting[0][0] if self._waiting else math.inf)
                 break
             else:
                 if status == "crc":
@@ -183,10 +280,9 @@ class TelegramReader:
                 self.discarded_bytes += 1
                 pos = start + 1
         del buf[:pos]
+        del self._prefix[:pos]
         self._base += pos
         self._seen = max(self._seen, self._base)
-        if self._waiting:
-            self._waiting = {k: n for k, n in self._waiting.items() if k >= self._base}
         return out
 
     def _skip(self, buf: bytearray, pos: int, stop: int, out: list[Telegram]) -> None:
@@ -214,7 +310,7 @@ class TelegramReader:
         if len(buf) < end:
             return ("framing" if foreign else "short"), 0
         crc = buf[end - 2] | (buf[end - 1] << 8)
-        if crc16(bytes(buf[start : end - 2])) != crc:
+        if _window_crc(self._prefix, buf, start, end - 2) != crc:
             return ("framing" if foreign else "crc"), 0
         return ("foreign" if foreign else "ok"), end
 
@@ -225,22 +321,22 @@ class TelegramReader:
         except "short", which is kept in ``_waiting`` with the stream length it needs.
         """
         base, have = self._base, self._base + len(buf)
-        for key, need in list(self._waiting.items()):
+        waiting = self._waiting
+        while waiting and waiting[0][0] <= have:  # only these can have changed
+            _, key = heapq.heappop(waiting)
             k = key - base
-            if k <= start or need > have:
-                continue
+            if k <= start:
+                continue  # at or before the candidate in hand: never looked at again
             status = self._check(buf, k)[0]
-            if status == "ok":
-                return True
-            if status == "short":
-                self._waiting[key] = self._needs(buf, k)
-            else:
-                del self._waiting[key]
+            if status in ("ok", "short"):
+                heapq.heappush(waiting, (self._needs(buf, k), key))
+                if status == "ok":
+                    return True
         k = buf.find(STX, max(start + 1, self._seen - base))
         while k >= 0:
             status = self._check(buf, k)[0]
             if status in ("ok", "short"):
-                self._waiting[base + k] = self._needs(buf, k)
+                heapq.heappush(waiting, (self._needs(buf, k), base + k))
                 if status == "ok":
                     self._seen = base + k + 1
                     return True

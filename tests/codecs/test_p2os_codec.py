@@ -272,7 +272,7 @@ def test_packet_size_limit_is_enforced() -> None:
 
 def test_command_arguments() -> None:
     assert command(Cmd.VEL, 40000) == command(Cmd.VEL, 32767)
-    assert command(Cmd.VEL, -40000) == command(Cmd.VEL, -32767)
+    assert command(Cmd.VEL, -40000) == command(Cmd.VEL, -32768)  # the wire carries magnitude 32768
     assert command(Cmd.SAY, "ab") == command(Cmd.SAY, b"ab")
     with pytest.raises(ValueError):
         command(256)
@@ -421,10 +421,10 @@ payloads = st.binary(min_size=1, max_size=MAX_PAYLOAD)
 def test_build_then_read_round_trips(payload: bytes) -> None:
     reader = PacketReader()
     assert reader.feed(build_packet(payload)) == [payload]
-    assert reader.buffered == 0
+    assert reader.buffered == (build_packet(payload)[-1] == 0xFA)  # a last FA may start a header
 
 
-@given(st.integers(0, 255), st.integers(-32767, 32767))
+@given(st.integers(0, 255), st.integers(-32768, 32767))
 def test_int_commands_round_trip(number: int, value: int) -> None:
     (payload,) = PacketReader().feed(command(number, value))
     cmd = decode_command(payload)
@@ -562,7 +562,9 @@ _junk_parts = st.one_of(
 
 def _frames_by_the_rules(stream: bytes) -> list[bytes]:
     """The receiver rules of p2os.md, byte by byte: hunt FA FB, reject a byte count outside
-    3..200 or a bad checksum and resume one byte further; an accepted packet is skipped whole."""
+    3..200 or a bad checksum and resume one byte further; an accepted packet is skipped whole,
+    but for a last byte FA, where the hunt resumes (a frame a lost byte ran into the next packet
+    must not swallow it)."""
     out: list[bytes] = []
     i = 0
     while i + 3 <= len(stream):
@@ -571,7 +573,7 @@ def _frames_by_the_rules(stream: bytes) -> list[bytes]:
             payload = stream[i + 3 : end - 2]
             if checksum(payload) == int.from_bytes(stream[end - 2 : end], "big"):
                 out.append(payload)
-                i = end
+                i = end - 1 if stream[end - 1] == 0xFA else end
                 continue
         i += 1
     return out
@@ -590,4 +592,4 @@ def test_reader_survives_header_dense_junk(parts: list[bytes], chunk: int, last:
         out += reader.feed(stream[i : i + chunk])
         assert reader.buffered <= MAX_PAYLOAD + 5
     assert out == _frames_by_the_rules(stream)
-    assert out[-1] == last and reader.buffered == 0
+    assert out[-1] == last and reader.buffered == (build_packet(last)[-1] == 0xFA)
