@@ -6,8 +6,8 @@
     pe-agent --sim --role evader --id 0                  one agent attached to that world
     pe-agent --sim --lockstep --seed 3                   world + agents in one process, fast
 
-Exit codes: 0 the evader was captured, the building explored (--evader-policy none) or a robot
-agent stopped cleanly; 1 time-out; 2 error.
+Exit codes: 0 the evader was captured (with --evaders N: every one), the building explored
+(--evader-policy none) or a robot agent stopped cleanly; 1 time-out; 2 error.
 """
 
 from __future__ import annotations
@@ -98,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --evader-policy none: end the exploration game at this explored fraction (default 0.9)",
     )
     g.add_argument("--pursuers", type=int, help="number of pursuers in a simulated game (default 2)")
+    g.add_argument("--evaders", type=int, help="number of evaders, each its own marker colour (default 1)")
     g.add_argument("--seed", type=int, help="seed of the simulated world (default 0)")
     g.add_argument(
         "--people",
@@ -175,7 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(camera, default: the path a robot runs) or from the world's detector model (oracle, "
         "for comparisons)",
     )
-    ZenohFlags.add_arguments(p.add_argument_group("Zenoh (as in the zenoh examples)"))
+    g = p.add_argument_group("Zenoh (as in the zenoh examples)")
+    ZenohFlags.add_arguments(g)
+    g.add_argument("--tls", action="store_true",
+                   help="with --sim: play the whole game over mutual TLS with the team's access control "
+                        "list, on throw-away certificates (needs pe-agent[field])")
     g = p.add_argument_group("Rerun viewer (as in the Rerun examples)")
     g.add_argument("--spawn", action="store_true", help="start a Rerun viewer and stream to it")
     g.add_argument(
@@ -201,6 +206,7 @@ def _config_from_args(args: argparse.Namespace) -> Config:
         "policy": args.policy,
         "evader_policy": args.evader_policy,
         "unknown_starts": args.unknown_starts,
+        "evaders": args.evaders,
     }
     sim = {
         "seed": args.seed,

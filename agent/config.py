@@ -144,6 +144,9 @@ class GameConfig:
     # evader's sub-team plays game.policy on its belief, the rest search the union) or "union"
     # (game.policy on the belief that some evader is in a cell, as for one evader)
     multi_policy: str = "assign"
+    # ... and a pursuer left over once each tracked evader has one joins the tracked evader it
+    # reaches soonest when that takes at most this long (s); else it searches for the unseen
+    multi_join_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

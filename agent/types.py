@@ -164,6 +164,7 @@ class Detection:
     confidence: float = 1.0
     sigma_bearing_rad: float = math.radians(1.0)
     sigma_range_m: float = 0.05
+    evader: int = 0  # which evader's marker (colour) this is: the number of evader/<n>
 
 
 @dataclass(frozen=True, slots=True)

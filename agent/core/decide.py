@@ -14,7 +14,7 @@ import numpy as np
 
 from agent.config import EvaderPolicy, PursuitPolicy
 from agent.coordination import evasion, policies, pursuit
-from agent.core import track
+from agent.core import evaders, track
 from agent.core.fold import uses_cycles
 from agent.core.state import AgentState
 from agent.estimation import belief as bel
@@ -37,15 +37,16 @@ def check_capture(state: AgentState, now: float) -> GameOver | None:
     me = ctx.me
     here = (state.pose.x_m, state.pose.y_m)
     if me.role is Role.PURSUER:
-        seen = state.evader.seen_by(me, now, within)
-        if seen is not None and pursuit.is_captured(seen, here, r_s):
-            return GameOver(me, now, "capture", me, math.dist(here, seen))
+        for k in evaders.active(state):  # several evaders: each one not captured yet
+            seen = evaders.estimate(state, k).seen_by(me, now, within)
+            if seen is not None and pursuit.is_captured(seen, here, r_s):
+                return GameOver(me, now, "capture", me, math.dist(here, seen), k)
         return None
     for p in state.peers.fresh:
         there = (p.pose.x_m, p.pose.y_m)
         fresh = p.sender.role is Role.PURSUER and now - p.stamp_s <= within
         if fresh and pursuit.is_captured(here, there, r_s):
-            return GameOver(me, now, "capture", p.sender, math.dist(here, there))
+            return GameOver(me, now, "capture", p.sender, math.dist(here, there), me.number)
     return None
 
 
@@ -89,8 +90,15 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
     ctx, pose, belief = state.ctx, state.pose, state.belief
     assert pose is not None and belief is not None
     g, timing = ctx.config.game, ctx.team
-    tracking = state.evader.detected_s >= now - g.sighting_timeout_s
     team = _team(state)
+    if g.evaders > 1:  # several evaders: who hunts which (agent.coordination.several)
+        state = evaders.decide(state, team, now)
+        made = state.decision
+        assert made is not None
+        hunting = made.roles.get(ctx.me) in ("chaser", "interceptor")
+        state = replace(state, phase=Phase.PURSUE if hunting else Phase.SEARCH)
+        return _drive(state, made.targets[ctx.me], hunting, now)
+    tracking = state.evader.detected_s >= now - g.sighting_timeout_s
     prev = state.decision
     period = timing.decide_s if tracking else timing.search_decide_s
     due = (
@@ -118,7 +126,15 @@ def pursuer(state: AgentState, now: float) -> tuple[AgentState, Command]:
         state, decision=decision, decided_s=decided_s, decision_stamp_s=belief.stamp_s,
         phase=Phase.PURSUE if tracking else Phase.SEARCH,
     )
-    goal = decision.targets[ctx.me]
+    return _drive(state, decision.targets[ctx.me], tracking, now)
+
+
+def _drive(state: AgentState, goal: Point, tracking: bool, now: float) -> tuple[AgentState, Command]:
+    """Move To Destination to ``goal``: limit cycles under the paper's policies, else the
+    platform's re-planning with give-way discs."""
+    ctx, pose = state.ctx, state.pose
+    assert pose is not None
+    g = ctx.config.game
     speed = g.pursuer_speed_mps
     replan_s = 2.0 if tracking else 5.0
     n = state.navigator
@@ -195,7 +211,7 @@ def camera_pan(state: AgentState, now: float) -> float:
     if state.phase == Phase.PURSUE:
         d = state.decision
         target = d.evader if d is not None and d.evader is not None else None
-        s = state.evader
+        s = evaders.estimate(state, evaders.hunted(state))  # the evader this pursuer hunts
         if s.position is not None and (target is None or now - s.stamp_s < 1.0):
             target = s.position
     if pose is not None and target is not None:

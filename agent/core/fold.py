@@ -75,6 +75,7 @@ def _masked(state: AgentState, scan: LaserScan) -> LaserScan:
         others = [(p.pose.x_m, p.pose.y_m) for r, p in state.peers.states.items() if r.role is Role.PURSUER]
     if state.evader.position is not None:
         others.append(state.evader.position)
+    others.extend(h.evader.position for h in state.hunts if h.evader.position is not None)  # several evaders
     # bodies the tracker sees walking are not building (one standing still becomes part of it)
     others.extend(t.position for t in state.tracks.confirmed if t.speed_mps >= ctx.moving_mask_mps)
     return mask_robots(scan, state.pose, others, ctx.config.robot.radius_m)
@@ -254,7 +255,7 @@ def _plausible_end(state: AgentState, m: GameOver, peers: dict[RobotId, RobotSta
     elif by in peers and now - seen.get(by, -math.inf) <= cfg.evidence_fresh_s:
         claimant = (peers[by].pose.x_m, peers[by].pose.y_m)
     target: Point | None = None
-    if me.role is Role.EVADER:
+    if me.role is Role.EVADER and me.number == m.evader:
         target = (pose.x_m, pose.y_m) if pose is not None else None
     elif est.position is not None and now - est.stamp_s <= cfg.evidence_fresh_s:
         target = est.position
@@ -324,19 +325,36 @@ def fold_messages(
                 maps = {**maps, m.sender: m}
         elif isinstance(m, GameOver):
             ends.append(m)
+    n, captured, captured_s = state.ctx.config.game.evaders, state.captured, state.captured_s
     for m in ends:
         if over is not None:
             break
-        if _plausible_end(state, m, peers, seen, est, now, cfg):
+        several = n > 1 and m.reason == "capture"
+        if several and m.evader in captured:
+            continue  # heard already
+        judged = est if not several or m.evader == 0 else _hunt_estimate(state, m.evader)
+        if _plausible_end(state, m, peers, seen, judged, now, cfg):
+            if several:  # that evader leaves the game; the game ends with the last one
+                captured, captured_s = captured | {m.evader}, {**captured_s, m.evader: m.stamp_s}
+                if captured < set(range(n)) and me != RobotId(Role.EVADER, m.evader):
+                    said = f"evader/{m.evader} captured by {m.captured_by}: it leaves the game"
+                    log.append((LogLevel.INFO, said))
+                    continue
             over = m
             log.append((LogLevel.INFO, f"game over ({m.reason}) announced by {m.sender}"))
         else:
             rejected = _reject(rejected, "game_over", m, log)
     known = replace(state.peers, states=peers, seen_s=seen, lost=lost)
     state = replace(
-        state, peers=known, peer_maps=maps, evader=est, game_over=over, rejected=rejected, frames=team
+        state, peers=known, peer_maps=maps, evader=est, game_over=over, rejected=rejected, frames=team,
+        captured=captured, captured_s=captured_s,
     )
     return state, frames
+
+
+def _hunt_estimate(state: AgentState, k: int) -> EvaderEstimate:
+    """Evader k's estimate (k >= 1; an empty one for a number this agent does not hunt)."""
+    return state.hunts[k - 1].evader if 0 < k <= len(state.hunts) else EvaderEstimate()
 
 
 def _placed(frames: team_frames.TeamFrames, m: Message) -> Message | None:
@@ -440,12 +458,26 @@ def fold_belief(state: AgentState, frames: list[Frame], reports: list[EvaderRepo
     return replace(state, belief=belief, evader=est, pending=tuple(report_frame(r) for r in reports))
 
 
-def fresh_peers(peers: Peers, now: float, stale_s: float) -> Peers:
-    """The peers heard from within ``stale_s``, in id order."""
-    fresh = tuple(
-        p for r, p in sorted(peers.states.items()) if now - peers.seen_s.get(r, -math.inf) < stale_s
-    )
-    return replace(peers, fresh=fresh)
+def fresh_peers(peers: Peers, now: float, stale_s: float, log: Log | None = None) -> Peers:
+    """The peers heard from within ``stale_s``, in id order; a peer silent for longer is lost.
+
+    This is the team's heartbeat: every agent publishes its state every tick, so an agent
+    whose loop stopped (frozen, hung, cut off) is lost after ``stale_s`` although its
+    liveliness token lives until Zenoh's lease runs out. Its last state is kept: the next one
+    it sends brings it back (:func:`fold_messages`). Newly lost peers are logged into ``log``."""
+    fresh: list[RobotState] = []
+    silent: list[RobotId] = []
+    for r, p in sorted(peers.states.items()):
+        if now - peers.seen_s.get(r, -math.inf) < stale_s:
+            fresh.append(p)
+        elif r not in peers.lost:
+            silent.append(r)
+    if not silent:
+        return replace(peers, fresh=tuple(fresh))
+    if log is not None:
+        log.extend((LogLevel.WARN, f"peer {r} silent for {stale_s:g} s; the team decides without it")
+                   for r in silent)
+    return replace(peers, fresh=tuple(fresh), lost=peers.lost | frozenset(silent))
 
 
 def map_due(state: AgentState, now: float) -> bool:

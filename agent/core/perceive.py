@@ -9,7 +9,7 @@ wherever the agent runs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from agent.estimation.perception.detector import MarkerDetector
@@ -25,13 +25,24 @@ class Perception(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class MarkerPerception:
-    """The colour-marker detector of :mod:`agent.estimation.perception` on each frame."""
+    """The colour-marker detector of :mod:`agent.estimation.perception` on each frame.
+
+    With several evaders, ``markers`` holds each one's marker (evader k wears ``markers[k]``,
+    a hue of its own): every frame goes through each, and each detection names its evader."""
 
     marker: MarkerConfig = field(default_factory=MarkerConfig)
     max_range_m: float = 8.0  # the camera's useful range: the footprint a miss clears
+    markers: tuple[MarkerConfig, ...] = ()
 
     def detect(self, frame: CameraFrame, scan: LaserScan | None) -> DetectionSet:
-        return MarkerDetector(frame.optics, self.marker).detect(
+        if not self.markers:
+            return self._detect(frame, scan, self.marker)
+        sets = [self._detect(frame, scan, m) for m in self.markers]
+        found = tuple(replace(d, evader=k) for k, s in enumerate(sets) for d in s.detections)
+        return replace(sets[0], detections=found)
+
+    def _detect(self, frame: CameraFrame, scan: LaserScan | None, marker: MarkerConfig) -> DetectionSet:
+        return MarkerDetector(frame.optics, marker).detect(
             frame.image, frame.pan_rad, frame.zoom, scan=scan, stamp_s=frame.stamp_s,
             max_range_m=self.max_range_m, tilt_rad=frame.tilt_rad,
         )

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 
 from agent.config import Config, Localization
 from agent.coordination.policies import Decision
+from agent.coordination.several import Assignment
 from agent.coordination.team_frames import Candidate, TeamFrames
 from agent.core import mapping
 from agent.core.mapping import KnownMap, MapConfig
@@ -21,6 +22,7 @@ from agent.estimation.belief import Belief, Frame
 from agent.estimation.evader import EvaderEstimate
 from agent.estimation.localization import SlamLocalizer, start_localizer
 from agent.estimation.occupancy import GridConfig, LogOddsGrid, empty_grid
+from agent.estimation.perception.markers import for_hue
 from agent.estimation.tracking.moving import DEFAULT_MOVING, MovingConfig
 from agent.estimation.tracking.tracks import TrackerConfig, Tracks
 from agent.maps.grid import OccupancyGrid
@@ -45,7 +47,9 @@ from agent.viz.events import VizItem
 class TeamTiming:
     """How often the team decides and shares, and when a peer counts as gone (s)."""
 
-    peer_stale_s: float = 3.0  # a peer not heard from for this long is left out of decisions
+    # a peer not heard from for this long is lost (the heartbeat: states come every tick, 0.1 s;
+    # 1.5 s rides out a lossy link's TCP retransmissions and notices a frozen agent within 2 s)
+    peer_stale_s: float = 1.5
     decide_s: float = 1.0  # team decisions while tracking, on multiples of this time
     search_decide_s: float = 2.0  # ... and while searching (the belief moves slowly then)
     velocity_fresh_s: float = 1.0  # the evader velocity estimate is used this long after a detection
@@ -114,7 +118,10 @@ def build_context(
         raise ValueError(f"localization must be one of {choices}, got {localization!r}") from None
     points = seeds or [(start_pose.x_m, start_pose.y_m)]
     known = mapping.given(grid, config, points) if grid is not None else mapping.blank(config, points)
-    perception = MarkerPerception(max_range_m=config.camera.max_range_m)
+    g = config.game
+    hues = g.marker_hues[: g.evaders] if g.evaders > 1 else ()  # one evader: the default marker
+    markers = tuple(for_hue(h, g.marker_hue_band) for h in hues)
+    perception = MarkerPerception(max_range_m=config.camera.max_range_m, markers=markers)
     return AgentContext(
         me, config, grid, known, start_pose, loc, seed, perception=perception, seeds=tuple(points)
     )
@@ -149,6 +156,19 @@ class RejectCounts:
 
 
 @dataclass(frozen=True, slots=True)
+class Hunt:
+    """One more evader's part of a pursuer's state (several evaders: evader/1, /2, ...; evader/0's
+    are :class:`AgentState`'s own ``evader``, ``belief``, ``pending`` and ``tracks``, so a game
+    with one evader is what it always was). Its own tracker, fed the laser and only this
+    evader's marker, keeps the evader track the marker confirms (:mod:`agent.core.evaders`)."""
+
+    evader: EvaderEstimate = field(default_factory=EvaderEstimate)
+    belief: Belief | None = None
+    pending: tuple[Frame, ...] = ()
+    tracks: Tracks = field(default_factory=Tracks)
+
+
+@dataclass(frozen=True, slots=True)
 class AgentState:
     """Everything the agent remembers between ticks (frozen; see the module docstring).
 
@@ -168,6 +188,10 @@ class AgentState:
     the team's; unknown starts: links to the teammates found so far, their held maps and
     states), ``merge_candidates`` registrations waiting for confirmation and
     ``merge_tried_s`` when each teammate's map was last registered (:mod:`agent.core.merge`).
+    Several evaders (``game.evaders``): ``hunts`` the estimate, belief and tracks of evader/1
+    on (evader/0's are the fields above), ``captured`` the evaders announced captured (they have
+    left the game) and ``assignment`` which pursuer hunts which evader
+    (:mod:`agent.coordination.several`).
     """
 
     ctx: AgentContext
@@ -201,6 +225,11 @@ class AgentState:
     frames: TeamFrames = field(default_factory=TeamFrames)
     merge_candidates: dict[RobotId, Candidate] = field(default_factory=dict)
     merge_tried_s: dict[RobotId, float] = field(default_factory=dict)
+    hunts: tuple[Hunt, ...] = ()
+    captured: frozenset[int] = frozenset()
+    captured_s: dict[int, float] = field(default_factory=dict)  # when each capture was announced
+    seen_after: dict[int, int] = field(default_factory=dict)  # sightings of a captured evader since
+    assignment: Assignment | None = None
 
     @property
     def world(self) -> KnownMap:
@@ -223,7 +252,9 @@ def initial_state(ctx: AgentContext) -> AgentState:
     slam = ctx.localization is Localization.SLAM
     loc = start_localizer(ctx.start_pose) if slam else None
     own_frame = pursuer and ctx.config.game.unknown_starts
+    more = ctx.config.game.evaders - 1 if pursuer else 0
     return AgentState(
+        hunts=tuple(Hunt(belief=bel.uniform(ctx.known.cells)) for _ in range(more)),
         ctx=ctx,
         belief=bel.uniform(ctx.known.cells) if pursuer else None,
         localizer=loc,

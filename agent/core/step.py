@@ -17,7 +17,8 @@ One tick, by stage:
    their messages transformed on receipt), the way ahead,
    the JPDAF tracks of moving bodies (laser clusters and marker sightings,
    :mod:`agent.core.track`) and the evader estimate from the evader's track, detections into
-   reports and the evader belief, the game's end;
+   reports and the evader belief, the game's end; with several evaders (``game.evaders``) each
+   evader's marker, reports, tracks, estimate and belief apart (:mod:`agent.core.evaders`);
 3. **decide** (:mod:`agent.core.decide`): capture, the pursuit policy of ``game.policy`` on
    the belief or the evasion policy of ``game.evader_policy``, or stop; driving there is
    :mod:`agent.navigation.move` (Move To Destination, limit cycles, give-way);
@@ -35,7 +36,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 from agent.coordination import team_frames
-from agent.core import decide, fold, merge, perceive, track, viz
+from agent.core import decide, evaders, fold, merge, perceive, track, viz
 from agent.core.state import AgentState, Inputs, Outputs
 from agent.estimation import map_merge
 from agent.navigation import move, safety
@@ -52,21 +53,31 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
     before_map = state.own_map  # the map as it was before this tick's scan: it explains static returns
     state = fold.fold_pose(state, inputs.odometry, inputs.scans)
     state = fold.fold_map(state, inputs.scans)
-    state, frames = fold.fold_messages(state, inputs.messages, now, log)
+    messages, hunt_reports = evaders.split_reports(state, inputs.messages)  # several evaders: theirs apart
+    state, frames = fold.fold_messages(state, messages, now, log)
     state = fold.fold_lost(state, inputs.peers_lost, log)
     state, links = merge.fold_frames(state, now, log)
     publish.extend(links)
+    old_world = state.world
     state = fold.fold_known(state, now)
+    if state.hunts:
+        state = evaders.carry(state, old_world)
     state = fold.fold_scans(state, inputs.scans)
     detections = inputs.detections
     if inputs.frames:
         detections = (*detections, *perceive.detect(inputs.frames, state.scan, ctx.perception))
-    state = track.fold_tracks(state, before_map, inputs.scans, detections, now)
+    if state.captured:  # several evaders: a captured one seen again was not captured
+        state = evaders.revive(state, inputs.messages, detections, log)
+    first = evaders.of_evader(detections, 0) if state.hunts else detections  # evader/0's marker only
+    state = track.fold_tracks(state, before_map, inputs.scans, first, now)
     if inputs.scans:
         state = merge.fold_rendezvous(state, log)
-    state, reports = fold.fold_detections(state, detections)
+    state, reports = fold.fold_detections(state, first)
     publish.extend(reports)
     state = fold.fold_belief(state, frames, reports)
+    if state.hunts:  # evader/1 on, each through the same stages on its own marker and reports
+        state, more = evaders.fold_others(state, before_map, inputs.scans, detections, hunt_reports, now, log)
+        publish.extend(more)
     log.extend((LogLevel.WARN, f"driver fault: {fault}") for fault in inputs.faults)
     peers = fold.fresh_peers(state.peers, now, ctx.team.peer_stale_s)
     state = replace(state, tick=state.tick + 1, peers=peers)
@@ -79,7 +90,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
         if over is not None:
             publish.append(over)
             log.append((LogLevel.INFO, f"capture announced: {over.captured_by} at d={over.distance_m:.2f} m"))
-            state = replace(state, game_over=over)
+            state = evaders.announce(state, over, log)
 
     if state.game_over is not None:
         state = replace(state, phase=Phase.STOPPED, nav=move.stopped(state.nav))

@@ -58,8 +58,10 @@ def items(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
     fresh_decision = state.decided_s != before.decided_s or state.tick % every.role_ticks == 1
     if d is not None and d is not before.decision and fresh_decision:
         ids = sorted(d.targets)
+        hunting = state.assignment.hunting if state.assignment is not None else {}  # several evaders
+        hunts = {i: f" -> evader/{k}" for i, k in hunting.items()}
         out.append(VizPoints(f"{base}/targets", tuple(d.targets[i] for i in ids), 0.15, (255, 140, 0),
-                             tuple(f"{i} {d.roles.get(i, '')}" for i in ids)))
+                             tuple(f"{i} {d.roles.get(i, '')}{hunts.get(i, '')}" for i in ids)))
         out.append(VizPoints(f"{base}/capture_points", d.slots, 0.1, (255, 0, 200)))
         estimate = (d.evader,) if d.evader is not None else ()
         out.append(VizPoints(f"{base}/evader_estimate", estimate, 0.2, (255, 60, 60)))
@@ -67,6 +69,7 @@ def items(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
         out.extend(_tracks(state.tracks, f"{base}/tracks"))
     if state.belief is not None and state.tick % every.belief_ticks == 1:
         out.append(_belief_image(state.world.cells, state.belief, f"{base}/belief"))
+        out.extend(_hunts(state, base))
     if state.own_map is not None and state.tick % every.map_ticks == 1:
         merged = team_map(state)
         assert merged is not None
@@ -78,6 +81,23 @@ def items(state: AgentState, before: AgentState) -> tuple[VizItem, ...]:
     if state.tick == 1:
         out.append(VizText("events", f"{me} started"))
     return tuple(out)
+
+
+def _hunts(state: AgentState, base: str) -> list[VizItem]:
+    """Several evaders: each other evader's belief (``belief_evader<k>``) and every active
+    evader's latest estimate, labelled with its id."""
+    if not state.hunts:
+        return []
+    out: list[VizItem] = [
+        _belief_image(state.world.cells, h.belief, f"{base}/belief_evader{k}")
+        for k, h in enumerate(state.hunts, start=1)
+        if h.belief is not None and k not in state.captured
+    ]
+    seen = [(k, e.position) for k, e in enumerate((state.evader, *(h.evader for h in state.hunts)))
+            if e.position is not None and k not in state.captured]
+    out.append(VizPoints(f"{base}/evader_estimates", tuple(p for _, p in seen), 0.2, (255, 60, 60),
+                         tuple(f"evader/{k}" for k, _ in seen)))
+    return out
 
 
 def _tracks(tracks: Tracks, path: str) -> tuple[VizPoints, VizPoints]:

@@ -33,7 +33,8 @@ from agent.types import Pose2, RobotId, Role
 
 # 2: EvaderReport footprints in metres (no cell indices), bearing-only sightings;
 # 3: EvaderReport carries the tracked velocity;
-# 4: positions name their frame (the team's or the sender's own), FrameLink
+# 4: positions name their frame (the team's or the sender's own), FrameLink; later within 4
+#    (backward-compatible: absent means 0): which evader a report or capture is of (``evader``)
 PROTOCOL_VERSION = 4
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_MAP_CELLS = 4096 * 4096  # a 200 m square at 5 cm; bounds the decompressed size
@@ -104,6 +105,7 @@ class EvaderReport:
     sigma_bearing_rad: float = 0.0
     velocity_mps: tuple[float, float] | None = None
     frame: RobotId | None = None  # None: the team frame; else the sender's own frame
+    evader: int = 0  # which evader (its marker colour): the number of evader/<n>
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,6 +115,8 @@ class GameOver:
     ``reason`` is ``capture``, ``timeout``, ``abort`` or ``explored`` (an exploration-only
     game reached its coverage target); ``captured_by`` names the pursuer
     within r_s (None unless captured); ``distance_m`` is the announcer's measured distance.
+    With several evaders a capture names the evader (``evader``, the number of evader/<n>): it
+    leaves the game, which ends with the last one's capture.
     """
 
     sender: RobotId
@@ -120,6 +124,7 @@ class GameOver:
     reason: str
     captured_by: RobotId | None = None
     distance_m: float | None = None
+    evader: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,6 +211,7 @@ def encode(msg: Message, game: str) -> bytes:
             "bearing": [msg.bearing_rad, msg.sigma_bearing_rad] if msg.bearing_rad is not None else None,
             "vel": list(msg.velocity_mps) if msg.velocity_mps is not None else None,
             "frame": _frame_text(msg.frame),
+            "evader": msg.evader,
         }
     elif isinstance(msg, MapUpdate):
         h, w = msg.logodds.shape
@@ -231,6 +237,7 @@ def encode(msg: Message, game: str) -> bytes:
             "reason": msg.reason,
             "by": str(msg.captured_by) if msg.captured_by is not None else None,
             "dist": msg.distance_m,
+            "evader": msg.evader,
         }
     return msgpack.packb(head | body, use_bin_type=True)
 
@@ -333,6 +340,12 @@ def _covariance(c: object, key: str) -> None:
         raise MessageError(f"field {key!r} is not positive semi-definite: {_show(c)}")
 
 
+def _evader_number(n: object) -> None:
+    """An evader's number: a small non-negative integer (absent on the wire means 0)."""
+    if not isinstance(n, int) or isinstance(n, bool) or not 0 <= n <= MAX_ROBOT_NUMBER:
+        raise MessageError(f"field 'evader': an evader number in 0..{MAX_ROBOT_NUMBER}, got {_show(n)}")
+
+
 def check_plausible(msg: Message) -> Message:
     """``msg`` itself if every field holds a value a robot can send (types, finiteness and the
     bounds of this module); raises :class:`MessageError` otherwise. :func:`decode` applies it
@@ -350,6 +363,7 @@ def check_plausible(msg: Message) -> Message:
         if msg.avoiding is not None:
             _check_robot(msg.avoiding, "avoiding")
     elif isinstance(msg, EvaderReport):
+        _evader_number(msg.evader)
         _pose(msg.observer, "observer")
         if msg.position is not None:
             _point(msg.position, "pos")
@@ -368,6 +382,7 @@ def check_plausible(msg: Message) -> Message:
             if math.hypot(*msg.velocity_mps) > MAX_SPEED_MPS:
                 raise MessageError(f"field 'vel': speed above {MAX_SPEED_MPS:g} m/s")
     elif isinstance(msg, GameOver):
+        _evader_number(msg.evader)
         if msg.reason not in _REASONS:
             raise MessageError(f"unknown game-over reason {_show(msg.reason)}")
         if msg.captured_by is not None:
@@ -453,7 +468,10 @@ def _parse(d: object, game: str) -> Message:
         if bearing is not None:
             b, sb = bearing
         vel = _vec(d, "vel", 2, optional=True)
-        return EvaderReport(sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, b, sb, vel, frame)  # type: ignore[arg-type]
+        return EvaderReport(
+            sender, t, Pose2(ox, oy, oth), pos, cov, pan, fov, rng, b, sb, vel, frame,  # type: ignore[arg-type]
+            d.get("evader", 0),
+        )
     if kind == "game_over":
         reason = d.get("reason")
         if reason not in _REASONS:
@@ -466,6 +484,7 @@ def _parse(d: object, game: str) -> Message:
             reason,
             _robot(by, "by") if by is not None else None,
             _num(d, "dist") if dist is not None else None,
+            d.get("evader", 0),
         )
     if kind == "map":
         return replace(_decode_map(d, sender, t), frame=frame)

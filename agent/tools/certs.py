@@ -17,6 +17,16 @@ folder per name holding what ``deploy/zenoh/peer-tls.json5`` reads from ``/etc/p
 ``ca.pem``, ``robot.pem``, ``robot.key``. Keys are mode 0600. Existing files are never
 overwritten without ``--force``; ``--reuse-ca`` signs new robots with the CA already there.
 Needs ``cryptography`` (``pip install 'pe-agent[field]'``).
+
+Each folder also gets ``zenoh.json5``: the TLS configuration of ``deploy/zenoh/peer-tls.json5``
+(a router's for ``base``) with a short lease and the team's **access control list**
+(:func:`team_acl`). Every Zenoh node checks what arrives on each link against the certificate
+name of the node at the other end: a robot ``pursuer2`` may put, and declare liveliness, only
+under its own keys (``pe/*/pursuer/2/**``, ``pe/*/sim/pursuer/2/cmd``, ``pe/*/alive/pursuer/2``),
+pursuers and the referee (``world``) and the ``operator`` (the team-wide stop) also on
+``pe/*/events``; ``base`` relays, so everything from it is accepted (the router enforces the
+same list on what robots send it). Anyone of the CA may subscribe. A name the list does not know
+may send nothing.
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import ipaddress
+import json
 import os
 import re
 import sys
@@ -99,6 +110,131 @@ def identities(robots: Sequence[str], hosts: Sequence[str] = ()) -> list[Identit
                 dns.append(host.lower())
         out.append(Identity(name, tuple(dict.fromkeys(dns)), tuple(dict.fromkeys(ips))))
     return out
+
+
+# -- the team's access control list and Zenoh configs ---------------------------------------
+
+RELAY = "base"  # the base station's router: relays every robot's messages, so all it sends passes
+REFEREE = "world"  # the simulator's world process: sensor frames, its status, the referee's events
+OPERATOR = "operator"  # pe-agent stop (and the simulation's launcher, which only watches)
+_ROBOT = re.compile(r"^(pursuer|evader)([0-9]{1,6})$")
+_SPEAK = ["put", "delete", "declare_queryable", "reply"]
+_LISTEN = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
+_ALL = [*_SPEAK, *_LISTEN, "liveliness_token"]
+ZENOH_PORT = 7447
+TLS_DIR = "/etc/pe-agent/tls"  # where deploy/zenoh/peer-tls.json5 expects a robot's files
+
+
+def robot_name(role: str, number: int) -> str:
+    """The certificate name of robot ``role``/``number`` (``pursuer1``), as ``pe-agent certs`` is given."""
+    return f"{role}{number}"
+
+
+def _speaks(name: str) -> tuple[list[str], list[str]]:
+    """The keys ``name`` may put under, and the liveliness tokens it may declare."""
+    m = _ROBOT.match(name)
+    if m is not None:
+        role, num = m.group(1), int(m.group(2))
+        own = [f"pe/*/{role}/{num}/**", f"pe/*/sim/{role}/{num}/cmd"]
+        return [*own, "pe/*/events"], [f"pe/*/alive/{role}/{num}"]
+    if name == RELAY:
+        return ["pe/**"], ["pe/**"]
+    if name == REFEREE:
+        return ["pe/*/events", "pe/*/sim/**"], []
+    if name == OPERATOR:
+        return ["pe/*/events"], []
+    return [], []  # anyone else of the CA may listen only
+
+
+def team_acl(names: Sequence[str]) -> dict[str, object]:
+    """Zenoh's ``access_control`` for a team of certificate names (see the module docstring).
+
+    Checked on what arrives (ingress) by each node, against the certificate name of the node
+    at the other end of the link; what a node sends (egress) goes to any team name. Under
+    ``default_permission: deny`` a name not in ``names`` (or a link without a certificate) can
+    neither send nor receive."""
+    rules: list[dict[str, object]] = [
+        {"id": "listen", "permission": "allow", "flows": ["ingress"], "messages": _LISTEN,
+         "key_exprs": ["pe/**"]},
+        {"id": "send", "permission": "allow", "flows": ["egress"], "messages": _ALL, "key_exprs": ["**"]},
+    ]
+    subjects: list[dict[str, object]] = []
+    policies: list[dict[str, object]] = []
+    for name in names:
+        puts, tokens = _speaks(name)
+        mine = ["listen", "send"]
+        if puts:
+            rules.append({"id": f"{name} puts", "permission": "allow", "flows": ["ingress"],
+                          "messages": _SPEAK, "key_exprs": puts})
+            mine.append(f"{name} puts")
+        if tokens:
+            rules.append({"id": f"{name} alive", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["liveliness_token"], "key_exprs": tokens})
+            mine.append(f"{name} alive")
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"id": name, "rules": mine, "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def zenoh_config(
+    name: str,
+    names: Sequence[str],
+    tls_dir: str,
+    *,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    lease_ms: int = 3000,
+) -> dict[str, object]:
+    """A whole Zenoh config for endpoint ``name`` of the team ``names``: mutual TLS with the files
+    under ``tls_dir``, no multicast scouting, the team's lease and access control list; a
+    router for :data:`RELAY`, a peer otherwise."""
+    files = {"root_ca_certificate": "ca.pem", "listen_private_key": "robot.key",
+             "listen_certificate": "robot.pem", "connect_private_key": "robot.key",
+             "connect_certificate": "robot.pem"}
+    tls: dict[str, object] = {k: f"{tls_dir.rstrip('/')}/{f}" for k, f in files.items()}
+    tls["enable_mtls"] = True
+    return {
+        "mode": "router" if name == RELAY else "peer",
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": lease_ms, "keep_alive": 4}, "tls": tls}},
+        "access_control": team_acl(names),
+    }
+
+
+def _field_config(who: Identity, team: Sequence[Identity], tls_dir: str) -> dict[str, object]:
+    """The config ``pe-agent certs`` writes for ``who``: listening on every interface, dialling
+    the base station (by its first --hosts address, else base.local) or, without one, every
+    teammate that has a --hosts address."""
+    def dial(w: Identity) -> str:
+        host = w.ips[0] if w.ips else (w.dns[2] if len(w.dns) > 2 else w.dns[1])
+        return f"tls/{host}:{ZENOH_PORT}"
+
+    base = [w for w in team if w.name == RELAY]
+    if who.name == RELAY:
+        seeds: list[str] = []
+    elif base:
+        seeds = [dial(base[0])]
+    else:
+        seeds = [dial(w) for w in team if w.name != who.name and (w.ips or len(w.dns) > 2)]
+    listen = [f"tls/0.0.0.0:{ZENOH_PORT}"] if who.name == RELAY or _ROBOT.match(who.name) else []
+    return zenoh_config(who.name, [w.name for w in team], tls_dir, listen=listen, connect=seeds)
+
+
+def write_configs(out: Path, who: Sequence[Identity], tls_dir: str = TLS_DIR) -> list[Path]:
+    """``OUT/NAME/zenoh.json5`` for every name of ``who`` (the whole team: the ACL names them all)."""
+    written = []
+    for w in who:
+        path = out / w.name / "zenoh.json5"
+        head = (f"// Zenoh config of {w.name}, written by pe-agent certs for the team "
+                f"{', '.join(x.name for x in who)}: mutual TLS and the team's access control list.\n"
+                f"// Check its endpoints; run with --zenoh-config {tls_dir.rstrip('/')}/zenoh.json5\n")
+        text = head + json.dumps(_field_config(w, who, tls_dir), indent=2) + "\n"
+        _write(path, text.encode(), secret=False)
+        written.append(path)
+    return written
 
 
 def _new_key() -> ec.EllipticCurvePrivateKey:
@@ -198,9 +334,12 @@ def make_team(
     *,
     force: bool = False,
     reuse_ca: bool = False,
+    configs: bool = True,
 ) -> list[Path]:
     """Write the CA (or load it with ``reuse_ca``) and every robot's files under ``out``;
-    returns the paths written. Refuses (CertError, nothing written) if any exists unless ``force``."""
+    returns the paths written. Refuses (CertError, nothing written) if any exists unless ``force``.
+    Every team folder's ``zenoh.json5`` is (re)written (unless not ``configs``): its access
+    control list names the team."""
     from cryptography import x509
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -238,7 +377,40 @@ def make_team(
         _write(folder / "robot.pem", cert.public_bytes(serialization.Encoding.PEM), secret=False)
         _write(folder / "ca.pem", ca_bytes, secret=False)
         written += [folder / "robot.key", folder / "robot.pem", folder / "ca.pem"]
-    return written
+    if not configs:
+        return written
+    # the access control list names the whole team: robots signed before with this CA too
+    team = [*who, *(_identity_of(f) for f in sorted(out.iterdir()) if f.is_dir() and f.name not in
+                    {w.name for w in who} and (f / "robot.pem").is_file())]
+    return written + write_configs(out, team)
+
+
+def _identity_of(folder: Path) -> Identity:
+    """The subject of a certificate made before (``folder/robot.pem``), for the team's ACL."""
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((folder / "robot.pem").read_bytes())
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return Identity(folder.name, (folder.name, f"{folder.name}.local"), ())
+    dns = tuple(san.get_values_for_type(x509.DNSName))
+    ips = tuple(str(i) for i in san.get_values_for_type(x509.IPAddress))
+    return Identity(folder.name, dns, ips)
+
+
+def sim_tls(folder: Path, robots: Sequence[str]) -> dict[str, Path]:
+    """Throw-away certificates for a simulated game on loopback (``pe-agent --sim --tls``): the
+    referee, the launcher (as the operator) and every robot get a certificate for 127.0.0.1 and
+    a Zenoh config (mutual TLS and the team's access control list, endpoints left to the
+    command line) in ``folder`` (keep it private: it holds the keys). Returns name -> config."""
+    names = [REFEREE, OPERATOR, *robots]
+    make_team(folder, identities(names, [f"{n}=127.0.0.1" for n in names]), configs=False)
+    out = {}
+    for n in names:
+        out[n] = folder / n / "zenoh.json5"
+        _write(out[n], json.dumps(zenoh_config(n, names, str(folder / n)), indent=2).encode(), secret=False)
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -251,8 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
             "NAME.local; add its IP addresses with --hosts."
         ),
         epilog=(
-            "Copy OUT/NAME/{ca.pem,robot.pem,robot.key} to /etc/pe-agent/tls/ on robot NAME "
-            "(robot.key readable by the service user only); keep OUT/ca.key off the robots. "
+            "Copy OUT/NAME/{ca.pem,robot.pem,robot.key,zenoh.json5} to /etc/pe-agent/tls/ on robot NAME "
+            "(robot.key readable by the service user only) and run it with --zenoh-config "
+            "/etc/pe-agent/tls/zenoh.json5; keep OUT/ca.key off the robots. "
             "Give the base station / router and the operator's laptop (for pe-agent stop) a name too."
         ),
     )
@@ -297,6 +470,9 @@ def main(argv: list[str] | None = None) -> int:
     for w in who:
         names = ", ".join([*w.dns, *w.ips])
         print(f"{w.name}: {args.out / w.name}/robot.pem  (SAN: {names})")
+    configs = sorted(str(f.parent.name) for f in written if f.name == "zenoh.json5")
+    print(f"Zenoh configs (mutual TLS + the team's access control list for {', '.join(configs)}): "
+          f"{args.out}/NAME/zenoh.json5")
     ca_key = args.out / "ca.key"
     print(f"CA: {args.out / 'ca.pem'}  ({len(written)} files written; keep {ca_key} off the robots)")
     return 0

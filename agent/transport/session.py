@@ -7,6 +7,11 @@ mode, the simulation's processes and the launcher all open their sessions here.
 
 Every configuration or connection error is a :class:`ZenohSetupError`, one line that names the
 flag, the ``[zenoh]`` key or the file it came from (the CLI prints it and exits 2).
+
+Every session gets the team's link timing (:class:`LinkTiming`: a 3 s lease, 4 keep-alives per
+lease) unless its file, table or flags set another lease: with Zenoh's 10 s default a frozen
+robot or a cut link keeps its liveliness token for 10 s. (The agents' own heartbeat, a teammate
+silent for ``TeamTiming.peer_stale_s``, notices a frozen loop sooner.)
 """
 
 from __future__ import annotations
@@ -25,6 +30,28 @@ if TYPE_CHECKING:  # zenoh loads in about 0.2 s: the CLI's parser (add_arguments
 
 class ZenohSetupError(ValueError):
     """A Zenoh configuration or session that cannot be made, as one line naming its source."""
+
+
+@dataclass(frozen=True, slots=True)
+class LinkTiming:
+    """The lease every team session announces (ms) and its keep-alives per lease."""
+
+    lease_ms: int = 3000  # a hung peer's token goes within 3 s; shorter drops peers on lossy radio
+    keep_alive: int = 4  # keep-alives per lease (Zenoh's default): one late one loses no peer
+
+
+ZENOH_DEFAULT_LEASE_MS = 10000  # what Zenoh announces when nothing sets transport/link/tx/lease
+
+
+def _team_timing(conf: zenoh.Config, timing: LinkTiming) -> None:
+    """The team's lease where the config left Zenoh's default."""
+    try:
+        lease = json.loads(conf.get_json("transport/link/tx/lease"))
+    except Exception:  # an unreadable value: Zenoh says what is wrong when the session opens
+        return
+    if lease == ZENOH_DEFAULT_LEASE_MS:
+        conf.insert_json5("transport/link/tx/lease", str(timing.lease_ms))
+        conf.insert_json5("transport/link/tx/keep_alive", str(timing.keep_alive))
 
 
 def _insert(conf: zenoh.Config, key: str, value: str, source: str) -> None:
@@ -70,6 +97,7 @@ def make_zenoh_config(
         if not sep or not key:
             raise ZenohSetupError(f"--cfg expects KEY:VALUE (a JSON5 value), got {item!r}")
         _insert(conf, key, value, f"--cfg {item}")
+    _team_timing(conf, LinkTiming())
     return conf
 
 

@@ -7,6 +7,14 @@ when a token disappears (process died, link lost for longer than the lease) the 
 ``lost`` input. Zenoh callbacks only decode and enqueue into bounded queues; malformed or
 foreign messages are counted and dropped, never raised. Sessions are opened from the command
 line's flags in :mod:`agent.transport.session`.
+
+Sender binding (:func:`binding_error`): a message must arrive on its own kind's key of the robot
+it names as its sender (a ``RobotState`` from pursuer 1 on ``pe/<game>/pursuer/1/state``, a
+``FrameLink`` on ``.../frames``); the events key carries only ``GameOver``, from the referee or
+operator (``world/0``), a pursuer claiming its own capture, or the evader announcing its own.
+Anything else is dropped and counted in ``misbound``. With the TLS deployment's access control
+(:mod:`agent.tools.certs`) a robot cannot put under another's keys at all, so the key names the
+certificate and the binding names the robot behind a message.
 """
 
 from __future__ import annotations
@@ -23,11 +31,36 @@ from agent.ports import Inbox
 from agent.protocol import keys
 from agent.protocol import messages as wire
 from agent.protocol.messages import EvaderReport, FrameLink, GameOver, MapUpdate, Message, RobotState
-from agent.types import RobotId
+from agent.types import RobotId, Role
 
 log = logging.getLogger(__name__)
 
 QUEUE_LEN = 1024
+_TOPIC = {RobotState: "state", EvaderReport: "evader", MapUpdate: "map", FrameLink: "frames"}
+
+
+def binding_error(key: str, msg: Message, game: str) -> str | None:
+    """Why ``msg`` cannot have come on ``key`` of ``game`` (None: it may have; see the module)."""
+    if key == keys.events(game):
+        if not isinstance(msg, GameOver):
+            return f"a {type(msg).__name__} on the events key"
+        role = msg.sender.role
+        if role is Role.WORLD:
+            return None
+        if msg.reason != "capture":
+            return f"{msg.sender} may not end the game by {msg.reason!r}"
+        if role is Role.PURSUER and msg.captured_by != msg.sender:
+            return f"{msg.sender} claims a capture by {msg.captured_by}"
+        if role is Role.EVADER and (msg.captured_by is None or msg.captured_by.role is not Role.PURSUER):
+            return f"{msg.sender} claims a capture by {msg.captured_by}"
+        return None
+    topic = _TOPIC.get(type(msg))
+    if topic is None:
+        return f"a {type(msg).__name__} on {key}"
+    if key != keys.robot_topic(game, msg.sender, topic):
+        return f"a {type(msg).__name__} from {msg.sender} on {key}"
+    return None
+
 
 
 class ZenohBus:
@@ -41,6 +74,8 @@ class ZenohBus:
         self.received = 0
         self.invalid = 0
         self.overflowed = 0
+        self.misbound = 0  # messages whose sender or kind does not match their key (dropped)
+        self.failed = 0  # callbacks that failed on a sample (contained, counted)
         self._pubs = {
             topic: session.declare_publisher(
                 keys.robot_topic(game, me, topic),
@@ -80,6 +115,15 @@ class ZenohBus:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
+            self._take(sample)
+        except Exception as e:  # a callback contains its failure: Zenoh's thread must go on
+            self.failed += 1
+            if self.failed == 1:
+                log.warning("message callback failed (%s: %.200s); such failures are counted",
+                            type(e).__name__, e)
+
+    def _take(self, sample: zenoh.Sample) -> None:
+        try:
             msg = wire.decode(sample.payload.to_bytes(), self.game)
         except wire.MessageError as e:
             self.invalid += 1
@@ -87,13 +131,24 @@ class ZenohBus:
             return
         if msg.sender == self.me:
             return
+        key = str(sample.key_expr)
+        why = binding_error(key, msg, self.game)
+        if why is not None:
+            self.misbound += 1
+            if self.misbound == 1:  # a flood must not flood the log
+                log.warning("dropped %s (sender binding); such messages are counted", why)
+            return
         self.received += 1
         self._enqueue(self._messages, msg)
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
-        rid = keys.robot_from_key(str(sample.key_expr))
-        if rid is None or rid == self.me:
-            return
+        key = str(sample.key_expr)
+        try:
+            rid = keys.robot_from_key(key)
+        except ValueError:  # digits int() refuses (e.g. superscripts): no robot of ours
+            rid = None
+        if rid is None or rid == self.me or key != keys.alive(self.game, rid):
+            return  # also alive/pursuer/01 or non-ASCII digits: not the key the robot declares
         if sample.kind == zenoh.SampleKind.DELETE:
             self._enqueue(self._lost, rid)
 

@@ -93,6 +93,7 @@ def encode_frame(f: SensorFrame) -> bytes:
                     x.confidence,
                     x.sigma_bearing_rad,
                     x.sigma_range_m,
+                    x.evader,  # several evaders: whose marker (an item of 5 is evader/0's)
                 ]
                 for x in ds.detections
             ],
@@ -132,8 +133,9 @@ def decode_frame(payload: bytes) -> SensorFrame:
         if d["det"] is not None:
             e = d["det"]
             items = tuple(
-                Detection(float(b), None if r < 0 else float(r), float(c), float(sb), float(sr))
-                for b, r, c, sb, sr in e["items"]
+                Detection(float(b), None if r < 0 else float(r), float(c), float(sb), float(sr),
+                          int(k[0]) if k else 0)
+                for b, r, c, sb, sr, *k in e["items"]
             )
             det = DetectionSet(float(e["t"]), items, float(e["pan"]), float(e["fov"]), float(e["max"]))
         camera: CameraFrame | DetectionSet | None = det

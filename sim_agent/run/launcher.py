@@ -4,6 +4,8 @@
 ``--world-only`` and ``--role/--id``), all over Zenoh on loopback with multicast scouting off:
 the world listens on a free local port and everyone else connects to it. It shows the game's
 progress from the world's status messages, prints a summary, and ends every child by PID.
+With ``--tls`` every process is on mutual TLS with the team's access control list, on
+throw-away certificates and configs (:func:`agent.tools.certs.sim_tls`) in the private scratch.
 
 Everything that can be checked is checked before any process starts (:func:`preflight`: seed,
 team size, maps, Zenoh flags). A recording saved by several processes is written in parts to a

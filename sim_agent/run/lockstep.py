@@ -45,7 +45,8 @@ def setup_world(config: Config, grid: OccupancyGrid) -> tuple[World, dict[RobotI
     rng = np.random.default_rng(config.sim.seed)
     robots = scenario.game_team(config)
     starts = scenario.start_poses(grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m)
-    world = World(grid, [(r, starts[r]) for r in robots], config.sim, config.robot, rng)
+    placed = [(r, starts[r]) for r in robots]
+    world = World(grid, placed, config.sim, config.robot, rng, config.game.marker_hues)
     return world, starts
 
 

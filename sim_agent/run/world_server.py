@@ -40,6 +40,9 @@ from sim_agent.world.simulator import DT_S, World
 
 log = logging.getLogger(__name__)
 
+STOP_POLL_S = 0.2
+"""How often a wait for the robots looks at its stop event (s): Ctrl-C answered at once."""
+
 
 class WorldServer:
     """Runs one simulated game over an open Zenoh session."""
@@ -56,7 +59,8 @@ class WorldServer:
         self.starts = scenario.start_poses(
             grid, robots, rng, config.robot.radius_m, config.game.clearance_margin_m
         )
-        self.world = World(grid, [(r, self.starts[r]) for r in robots], config.sim, config.robot, rng)
+        self.world = World(grid, [(r, self.starts[r]) for r in robots], config.sim, config.robot, rng,
+                           config.game.marker_hues)
         self.referee = Referee(config, self.world, config.game.map, self.starts)
         self.world_viz = world_viz
         self._world_lock = threading.Lock()
@@ -148,11 +152,18 @@ class WorldServer:
         except Exception as e:
             self._contain("liveliness callback", e)
 
-    def wait_for_robots(self, timeout_s: float) -> set[RobotId]:
-        """Block until every robot's agent is up; returns the missing ones (empty = all)."""
+    def wait_for_robots(self, timeout_s: float, stop: threading.Event | None = None) -> set[RobotId]:
+        """Block until every robot's agent is up, ``timeout_s`` passes or ``stop`` is set (a
+        signal handler's event: checked every STOP_POLL_S, since a signal does not end a wait);
+        returns the missing ones (empty = all)."""
         expected = set(self.world.robots)
-        seen = wait_for_tokens(self.session, self.game, expected, timeout_s)
-        return expected - seen
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = max(0.0, deadline - time.monotonic())
+            wait_s = remaining if stop is None else min(remaining, STOP_POLL_S)
+            seen = wait_for_tokens(self.session, self.game, expected, wait_s)
+            if expected <= seen or wait_s >= remaining or (stop is not None and stop.is_set()):
+                return expected - seen
 
     def _apply_inputs(self) -> None:
         with self._lock:
@@ -202,7 +213,7 @@ class WorldServer:
         frames = []
         with self._world_lock:
             for rid in self._pubs:
-                if not w.robots[rid].active:
+                if not w.robots[rid].active and rid not in w.left:  # a captured evader hears its end
                     continue
                 scan = w.scan(rid) if laser else None  # also feeds the laser emulators
                 frames.append(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from agent.types import CameraFrame, Pose2, RobotId, Role
@@ -23,6 +24,17 @@ if TYPE_CHECKING:
     from sim_agent.world.simulator import World
 
 POSTER_COLOURS = ((0, 170, 250), (0, 200, 235), (30, 140, 255))  # BGR: orange to yellow
+MARKER_SV = (255, 245)  # other evaders' markers: saturated and bright as the yellow (0, 215, 245)
+
+
+def marker_panel(number: int, hues: tuple[int, ...]) -> MarkerPanel:
+    """Evader ``number``'s marker: the paper's yellow for evader 0, else a panel of its hue
+    (``game.marker_hues``, OpenCV 0-179) at the yellow's saturation and brightness."""
+    if number == 0 or number >= len(hues):
+        return MarkerPanel()
+    hsv = np.array([[[hues[number], *MARKER_SV]]], dtype=np.uint8)
+    b, g, r = (int(v) for v in cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0])
+    return MarkerPanel(color_bgr=(b, g, r))
 
 
 def rendered_person(q: Person) -> list[RenderedRobot]:
@@ -84,7 +96,8 @@ class RenderedCameras:
         w = self.world
         me = w.robots[rid]
         others = [
-            RenderedRobot(o.pose, o.radius_m, marker=MarkerPanel() if o.rid.role is Role.EVADER else None)
+            RenderedRobot(o.pose, o.radius_m, marker=marker_panel(o.rid.number, w.marker_hues)
+                          if o.rid.role is Role.EVADER and o.rid not in w.left else None)
             for o in w.robots.values()
             if o.rid != rid
         ]

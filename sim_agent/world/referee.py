@@ -99,6 +99,10 @@ class GameResult:
     """Capture announcements the truth did not support: {"t_s", "by" (the pursuer named),
     "announced_by", "true_distance_m" (None: no such pursuer)}; the game went on after each.
     At most :data:`MAX_FALSE_CAPTURES_LISTED` (``extra["false_captures_total"]`` counts all)."""
+    evaders: list[dict[str, Any]] = field(default_factory=list)
+    """Per evader (``game.evaders``): {"id", "captured", "capture_time_s", "captured_by"}; the
+    fields above mean all evaders (``captured`` only when all were, ``capture_time_s`` and
+    ``captured_by`` the last capture's)."""
     version: str = agent.__version__
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -137,6 +141,8 @@ class Referee:
         self.coverage = CoverageScorer(truth)
         self.fraction_at: dict[str, float | None] = {_mark_key(t): None for t in MARKS_S}
         self.explore_time_s: float | None = None
+        self.evaders = sorted(r for r in world.robots if r.role is Role.EVADER)
+        self.captures: dict[RobotId, GameOver] = {}  # the true capture of each evader captured
 
     def observe(self, msgs: list[Message]) -> None:
         """Note robots' phases, the pursuers' maps and the first true capture announced
@@ -168,9 +174,16 @@ class Referee:
         if m.reason != "capture":
             self.ignored += 1
             return
-        d = self._true_distance(m.captured_by)
+        evader = RobotId(Role.EVADER, m.evader)
+        if evader in self.captures:
+            return  # that evader's capture is known (a teammate's or the evader's own echo)
+        d = self._true_distance(m.captured_by, evader)
         if d is not None and d <= self.config.game.capture_radius_m + CAPTURE_TOLERANCE_M:
-            self.over, self.true_distance_m = m, d
+            self.captures[evader] = m
+            if len(self.captures) == len(self.evaders):  # the last one: the game is over
+                self.over, self.true_distance_m = m, d
+            else:  # it leaves the game; the others play on
+                self.world.leave(evader)
             return
         self.false_total += 1
         if len(self.false_captures) < MAX_FALSE_CAPTURES_LISTED:
@@ -201,11 +214,11 @@ class Referee:
             return self.over
         return None
 
-    def _true_distance(self, rid: RobotId | None) -> float | None:
-        """The true distance (m) from pursuer ``rid`` to the evader (None: no such pursuer)."""
-        if rid is None or rid.role is not Role.PURSUER or rid not in self.world.robots:
+    def _true_distance(self, rid: RobotId | None, evader: RobotId) -> float | None:
+        """The true distance (m) from pursuer ``rid`` to ``evader`` (None: no such robots)."""
+        if rid is None or rid.role is not Role.PURSUER or evader not in self.evaders:
             return None
-        return self.world.evader_distances().get(rid)
+        return self.world.evader_distance(rid, evader)
 
     def result(self) -> GameResult:
         w, over, g = self.world, self.over, self.config.game
@@ -243,8 +256,19 @@ class Referee:
             unknown_starts=g.unknown_starts,
             **self._merge_fields(),
             false_captures=list(self.false_captures),
+            evaders=[self._evader_entry(e) for e in self.evaders],
             extra=self._extra(),
         )
+
+    def _evader_entry(self, e: RobotId) -> dict[str, Any]:
+        """One evader's line of the result: whether, when and by whom it was captured."""
+        m = self.captures.get(e)
+        return {
+            "id": str(e),
+            "captured": m is not None,
+            "capture_time_s": round(m.stamp_s, 3) if m is not None else None,
+            "captured_by": str(m.captured_by) if m is not None and m.captured_by is not None else None,
+        }
 
     def _merge_fields(self) -> dict[str, dict[str, float | None]]:
         """Per pursuer, when it linked its last teammate and the error of its links (unknown

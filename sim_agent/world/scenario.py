@@ -19,11 +19,13 @@ from agent.maps.grid import OccupancyGrid
 from agent.maps.planning import PlanningGrid, build_planning_grid
 from agent.types import Odometry, Pose2, RobotId, Role
 
+EVADER_APART_M = 1.0  # several evaders: no two start nearer than this (m)
 
-def team(n_pursuers: int, evader: bool = True) -> list[RobotId]:
-    """The default team: pursuers 1..n and evader 0 (none when ``evader`` is False)."""
+
+def team(n_pursuers: int, evader: bool = True, evaders: int = 1) -> list[RobotId]:
+    """The default team: pursuers 1..n and evaders 0..evaders-1 (none when ``evader`` is False)."""
     pursuers = [RobotId(Role.PURSUER, i) for i in range(1, n_pursuers + 1)]
-    return pursuers + ([RobotId(Role.EVADER, 0)] if evader else [])
+    return pursuers + ([RobotId(Role.EVADER, k) for k in range(evaders)] if evader else [])
 
 
 def exploration_only(config: Config) -> bool:
@@ -73,7 +75,7 @@ def agent_odometry(config: Config, rid: RobotId, true_start: Pose2, o: Odometry)
 def game_team(config: Config) -> list[RobotId]:
     """The robots of a configured game: ``sim.pursuers`` pursuers, and the evader unless the
     game is exploration-only."""
-    return team(config.sim.pursuers, evader=not exploration_only(config))
+    return team(config.sim.pursuers, evader=not exploration_only(config), evaders=config.game.evaders)
 
 
 def start_poses(
@@ -106,7 +108,8 @@ def start_poses(
             node = int(rng.choice(far))
             ex, ey = planner.node_xy(node)
             poses[r] = Pose2(float(ex), float(ey), float(rng.uniform(-math.pi, math.pi)))
-            far = far[far != node]
+            fx, fy = planner.node_xy(far)  # several evaders start apart (not within a metre)
+            far = far[(far != node) & (np.hypot(fx - ex, fy - ey) >= EVADER_APART_M)]
     return poses
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import binary_dilation
 
-from agent.config import RobotConfig, SimConfig
+from agent.config import GameConfig, RobotConfig, SimConfig
 from agent.maps.grid import OccupancyGrid
 from agent.maps.regions import clearance_m
 from agent.types import (
@@ -84,8 +84,11 @@ class World:
         sim: SimConfig,
         limits: RobotConfig,
         rng: np.random.Generator,
+        marker_hues: tuple[int, ...] = GameConfig().marker_hues,
     ) -> None:
         self.grid = grid
+        self.marker_hues = marker_hues  # evader k's marker hue (OpenCV 0-179; evader 0 the yellow)
+        self.left: set[RobotId] = set()  # captured evaders: parked, their markers down (not seen)
         self.sim = sim
         self.limits = limits
         self.rng = rng
@@ -134,6 +137,12 @@ class World:
         """Take a robot out of the game (its process died): it stops and stays put."""
         r = self.robots[rid]
         r.active, r.cmd = False, (0.0, 0.0)
+
+    def leave(self, rid: RobotId) -> None:
+        """A captured evader leaves the game: it stops where it is (a parked robot, still a body
+        for lasers and collisions) and takes its marker down, so no camera detects it."""
+        self.deactivate(rid)
+        self.left.add(rid)
 
     def step(self) -> None:
         """Advance the world by one 100 ms cycle."""
@@ -400,7 +409,7 @@ class World:
             return self.cameras.frame(rid, r.camera_pan_rad)
         found: list[Detection] = []
         for o in self.robots.values():
-            if o.rid.role is not Role.EVADER or o.rid == rid:
+            if o.rid.role is not Role.EVADER or o.rid == rid or o.rid in self.left:
                 continue
             dx, dy = o.pose.x_m - r.pose.x_m, o.pose.y_m - r.pose.y_m
             d = math.hypot(dx, dy)
@@ -419,15 +428,24 @@ class World:
                     1.0,
                     s.detection_bearing_sigma_rad,
                     s.detection_range_sigma_m,
+                    o.rid.number,
                 )
             )
         return DetectionSet(self.time_s, tuple(found), r.camera_pan_rad, s.camera_fov_rad, s.camera_range_m)
 
     # ------------------------------------------------------------ referee's view
 
+    def evader_distance(self, pursuer: RobotId, evader: RobotId) -> float | None:
+        """True distance (m) from ``pursuer`` to ``evader`` (None: no such robots)."""
+        if pursuer not in self.robots or evader not in self.robots:
+            return None
+        return self.robots[evader].pose.distance_to(self.robots[pursuer].pose)
+
     def evader_distances(self) -> dict[RobotId, float]:
-        """True distance from each active pursuer to the nearest evader (m)."""
-        evaders = [r.pose for r in self.robots.values() if r.rid.role is Role.EVADER]
+        """True distance from each active pursuer to the nearest evader still in the game (m)."""
+        evaders = [
+            r.pose for r in self.robots.values() if r.rid.role is Role.EVADER and r.rid not in self.left
+        ]
         return {
             r.rid: min(e.distance_to(r.pose) for e in evaders)
             for r in self.robots.values()

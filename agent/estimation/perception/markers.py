@@ -12,7 +12,7 @@ combines the two.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -106,6 +106,15 @@ class Blob:
     def shape_score(self) -> float:
         """1 for a solid rectangle, lower for ragged or hollow shapes."""
         return min(1.0, self.fill * self.solidity / 0.9)
+
+
+def for_hue(hue: int, band: int, base: MarkerConfig | None = None) -> MarkerConfig:
+    """The marker of OpenCV hue ``hue`` (0-179) within ``band`` either side (several evaders,
+    one colour each), the other filters as ``base``'s; hue 27 band 7 is the default yellow."""
+    base = base or MarkerConfig()
+    low = (max(0, hue - band), base.hsv_low[1], base.hsv_low[2])
+    high = (min(179, hue + band), base.hsv_high[1], base.hsv_high[2])
+    return replace(base, hsv_low=low, hsv_high=high)
 
 
 def threshold_marker(bgr: NDArray[np.uint8], cfg: MarkerConfig) -> NDArray[np.uint8]:
