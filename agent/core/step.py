@@ -79,7 +79,7 @@ def step(state: AgentState, inputs: Inputs, now: float) -> tuple[AgentState, Out
         state, more = evaders.fold_others(state, before_map, inputs.scans, detections, hunt_reports, now, log)
         publish.extend(more)
     log.extend((LogLevel.WARN, f"driver fault: {fault}") for fault in inputs.faults)
-    peers = fold.fresh_peers(state.peers, now, ctx.team.peer_stale_s)
+    peers = fold.fresh_peers(state.peers, now, ctx.team.peer_stale_s, log)
     state = replace(state, tick=state.tick + 1, peers=peers)
 
     if state.pose is None:

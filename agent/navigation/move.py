@@ -5,7 +5,9 @@ that advance it by one tick: :func:`go` (Move To Destination on a path planned o
 map), :func:`navigate` (the same, switching to a limit cycle round a robot or an unmapped
 obstacle that obstructs the way, with the dynamic role rule) and :func:`give_way` (ours:
 stepping aside where walls leave no room for the cycle). :func:`baseline_discs` is the
-platform's re-planning round obstructing robots, used by the baseline policies.
+platform's re-planning round obstructing robots, used by the baseline policies. Both
+:func:`go` and :func:`navigate` end in :func:`recover` (issue 17): a pursuer that makes no
+progress plans round what blocks it (:mod:`agent.navigation.progress`).
 
 Pure: every function takes the state it advances and returns a new one with the command
 (v in m/s, w in rad/s); nothing is mutated.
@@ -19,10 +21,11 @@ from dataclasses import dataclass, field, replace
 
 from agent.config import RobotConfig
 from agent.maps.planning import PlanningGrid
-from agent.navigation import limit_cycle, safety
+from agent.navigation import limit_cycle, progress, safety
 from agent.navigation.follow import FollowerConfig, carrot_index, drive_to
 from agent.navigation.limit_cycle import Avoidance, Mover
-from agent.types import Point, Pose2, RobotId
+from agent.navigation.progress import Progress, ProgressConfig
+from agent.types import Point, Pose2, RobotId, Role
 
 Disc = tuple[float, float, float]  # (x, y, radius) in metres
 Command = tuple[float, float]  # (v m/s, w rad/s)
@@ -46,6 +49,7 @@ class NavConfig:
     static_range_m: float = 1.5  # unmapped laser returns nearer than this can be static obstacles
     unmapped_clearance_m: float = 0.3  # ... when this far from any mapped wall
     follower: FollowerConfig = field(default_factory=FollowerConfig)
+    progress: ProgressConfig = field(default_factory=ProgressConfig)
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,19 +59,24 @@ class Surroundings:
     ``front_clearance_m``: how far the centre can drive straight before the body touches a
     return, plus the radius; ``front_side`` +1 when that return is on the left, -1 on the
     right; ``unmapped`` the nearest return ahead that the known map does not explain (team
-    frame), a candidate static obstacle.
+    frame), a candidate static obstacle; ``front_point`` the limiting return (team frame; None
+    without a pose or a return), what blocks the robot when it makes no progress;
+    ``near_unmapped`` the returns within ``progress.reach_m`` that the map does not explain
+    (team frame, thinned), which it then plans round too.
     """
 
     front_clearance_m: float = math.inf
     front_side: float = 0.0
     unmapped: Point | None = None
+    front_point: Point | None = None
+    near_unmapped: tuple[Point, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
 class NavState:
     """One robot's navigation between ticks: its goal, the planned path (passed points
-    dropped), the goal and time it was planned for, the number of discs it went round and the
-    active limit cycle."""
+    dropped), the goal and time it was planned for, the number of discs it went round, the
+    active limit cycle and the no-progress detector (:mod:`agent.navigation.progress`)."""
 
     goal: Point | None = None
     path: tuple[Point, ...] = ()
@@ -75,6 +84,7 @@ class NavState:
     path_stamp_s: float = -math.inf
     n_avoiding: int = 0
     avoidance: Avoidance | None = None
+    progress: Progress = field(default_factory=Progress)
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,7 +99,7 @@ class Navigator:
 
 def stopped(nav: NavState) -> NavState:
     """No goal, no path, no cycle (the game is over, or the robot idles)."""
-    return replace(nav, goal=None, path=(), avoidance=None)
+    return replace(nav, goal=None, path=(), avoidance=None, progress=Progress())
 
 
 def go(
@@ -105,8 +115,32 @@ def go(
     stop_at_m: float = 0.0,
 ) -> tuple[NavState, Command]:
     """Move To Destination: straight when the goal is near (``straight_m``) and the segment is
-    clear, else along a path planned on the inflated map that goes round ``discs``."""
+    clear, else along a path planned on the inflated map that goes round ``discs`` (and the
+    no-progress overlay); a robot that gets stuck re-plans or backs off (:func:`recover`)."""
+    out = _go(nav, n, pose, around, goal, now, speed, replan_s, discs, stop_at_m)
+    return recover(out, n, pose, around, goal, now, [(x, y) for x, y, _ in discs])
+
+
+def _go(
+    nav: NavState,
+    n: Navigator,
+    pose: Pose2,
+    around: Surroundings,
+    goal: Point,
+    now: float,
+    speed: float,
+    replan_s: float,
+    discs: Sequence[Disc],
+    stop_at_m: float = 0.0,
+) -> tuple[NavState, Command]:
+    """:func:`go` without the no-progress watch (the limit-cycle navigation calls it)."""
     cfg = n.cfg
+    blocks = progress.active(nav.progress, now)
+    if blocks:  # the no-progress overlay: plan round it, and never aim into it
+        discs = [*discs, *(d for b in blocks for d in b.discs)]
+        pl = n.planner
+        pc = cfg.progress
+        goal = progress.free_goal(goal, blocks, pl.node_x_m, pl.node_y_m, pc.goal_reach_m, pc.margin_m)
     here = (pose.x_m, pose.y_m)
     planner = n.planner
     path = nav.path
@@ -185,8 +219,32 @@ def navigate(
     flow points into a non-traversable cell within ``probe_m``), the robot keeps its role but
     instead plans round a standing obstacle, or steps aside for a moving one and waits
     (:func:`give_way`; ours). A pursuer plans round the robots standing aside for it. The
-    evader plans round the pursuers within 5 m and takes the cycle where there is room."""
+    evader plans round the pursuers within 5 m and takes the cycle where there is room.
+
+    A robot that makes no progress re-plans round what blocks it, or backs off first
+    (:func:`recover`); bodies in that overlay are planned round, not circled."""
+    out = _navigate(nav, n, pose, around, goal, now, speed, replan_s, movers, radius_m, yield_always, known)
+    others = [m.position for m in movers] + list(known)
+    return recover(out, n, pose, around, goal, now, others)
+
+
+def _navigate(
+    nav: NavState,
+    n: Navigator,
+    pose: Pose2,
+    around: Surroundings,
+    goal: Point,
+    now: float,
+    speed: float,
+    replan_s: float,
+    movers: Sequence[Mover],
+    radius_m: float,
+    yield_always: bool,
+    known: Sequence[Point],
+) -> tuple[NavState, Command]:
+    """:func:`navigate` without the no-progress watch."""
     cfg = n.cfg
+    blocks = progress.active(nav.progress, now)
     here = (pose.x_m, pose.y_m)
     discs: list[Disc]
     if yield_always:
@@ -208,6 +266,9 @@ def navigate(
         d = math.dist(here, m.position)
         if d > radius_m + cfg.influence_m:
             continue
+        slow = math.hypot(*m.velocity) < cfg.progress.moving_mps
+        if blocks and slow and progress.inside(m.position, blocks):
+            continue  # it stopped in my way and made me stuck: the path goes round it
         keep = (
             cur is not None
             and cur.obstacle == m.rid
@@ -221,6 +282,8 @@ def navigate(
         if (keep or hit) and (best is None or d < best[0]):
             best = (d, m, m.position, m.velocity, radius_m)
     static = static_obstacle(around, known, n.robot.radius_m + cfg.static_reach_m)
+    if static is not None and progress.inside(static, blocks):
+        static = None  # the overlay's path goes round it
     if static is not None:
         r_static = n.robot.radius_m + cfg.cycle_margin_m
         d = math.dist(here, static)
@@ -230,7 +293,7 @@ def navigate(
         if (keep or hit) and (best is None or d < best[0]):
             best = (d, None, static, (0.0, 0.0), r_static)
     if best is None:
-        return go(replace(nav, avoidance=None), n, pose, around, goal, now, speed, replan_s, discs)
+        return _go(replace(nav, avoidance=None), n, pose, around, goal, now, speed, replan_s, discs)
     _, other, centre, cvel, radius = best
     rid = other.rid if other is not None else None
     if cur is not None and cur.obstacle == rid:
@@ -245,10 +308,57 @@ def navigate(
             pose, centre, cvel, sigma, radius, speed, n.robot.max_w_radps, cfg.follower.k_heading
         )
     if yield_always:
-        return go(nav, n, pose, around, goal, now, speed, replan_s, discs)
+        return _go(nav, n, pose, around, goal, now, speed, replan_s, discs)
     if other is None or math.hypot(*cvel) < 0.05:
-        return go(nav, n, pose, around, goal, now, speed, replan_s, [(*centre, radius)])
+        return _go(nav, n, pose, around, goal, now, speed, replan_s, [(*centre, radius)])
     return give_way(nav, n, pose, other, speed)
+
+
+def recover(
+    out: tuple[NavState, Command],
+    n: Navigator,
+    pose: Pose2,
+    around: Surroundings,
+    goal: Point,
+    now: float,
+    others: Sequence[Point],
+) -> tuple[NavState, Command]:
+    """The no-progress watch on this tick's navigation (:func:`progress.watch`): a robot that
+    wants to move (its goal farther than ``arrived_m``) and has not got anywhere for
+    ``window_s`` puts what blocks it (the laser's limiting return ahead) into the planner's
+    overlay and re-plans on the next tick (path and limit cycle dropped), backing off first
+    when it is pressed against it and there is room behind, on the map and clear of the
+    robots in ``others``. A robot giving way waits ``wait_s`` for the keeper, then plans round
+    it as a stopped body."""
+    nav, cmd = out
+    pc = n.cfg.progress
+    if not pc.enabled or (n.me.role is Role.EVADER and not pc.evader):
+        return out
+    here = (pose.x_m, pose.y_m)
+    a = nav.avoidance
+    wants = math.dist(here, goal) > pc.arrived_m
+    front = around.front_point
+    if a is not None and a.spot is not None:  # giving way: if anything blocks, the keeper does
+        block: progress.Block | None = progress.Block(
+            ((*a.centre, n.robot.radius_m + pc.body_m + pc.margin_m),), math.inf
+        )
+        front_m, window = math.inf, pc.wait_s
+    else:
+        block = progress.blocker(pose, front, around.front_clearance_m, around.near_unmapped, pc,
+                                 n.robot.radius_m)
+        front_m = math.dist(here, front) if front is not None else math.inf
+        window = pc.window_s
+    behind = progress.behind_point(pose, pc)
+    # room behind on the map: the body fits there, or backing brings it no nearer the walls
+    room = n.planner.clearance_at(*behind) > min(n.robot.radius_m, n.planner.clearance_at(*here))
+    can_back = progress.behind_clear(pose, room, others, pc, n.robot.radius_m)
+    verdict = progress.watch(nav.progress, pose, goal, now, wants, block, can_back, front_m, pc, window)
+    nav = replace(nav, progress=verdict.progress)
+    if verdict.stuck:
+        nav = replace(nav, path=(), avoidance=None)
+    if verdict.backing:
+        return nav, (-pc.backoff_mps, 0.0)
+    return nav, cmd
 
 
 def give_way(
