@@ -173,6 +173,7 @@ def drive(tmp: Path, w: float, h: float, homes: dict[RobotId, tuple[float, float
     return game, arrived
 
 
+@pytest.mark.slow  # a few seconds of lock-step: the fast tier stays under two minutes
 def test_two_pursuers_head_on_in_the_open_pass_without_contact(tmp_path: Path) -> None:
     """Head-on on the same line: one goes round the other on a limit cycle; no contact."""
     homes = {P1: (2.0, 4.0, 0.0), P2: (12.0, 4.0, 180.0)}
@@ -182,6 +183,7 @@ def test_two_pursuers_head_on_in_the_open_pass_without_contact(tmp_path: Path) -
     assert max(arrived.values()) < 40.0
 
 
+@pytest.mark.slow  # a few seconds of lock-step: the fast tier stays under two minutes
 def test_two_pursuers_crossing_pass_without_contact(tmp_path: Path) -> None:
     """Paths crossing at right angles, both arriving at the crossing together."""
     homes = {P1: (2.0, 6.0, 0.0), P2: (8.0, 0.8, 90.0)}
@@ -190,6 +192,7 @@ def test_two_pursuers_crossing_pass_without_contact(tmp_path: Path) -> None:
     assert game.world.robot_robot_collisions == 0 and game.world.min_pursuer_separation_m > 0.6
 
 
+@pytest.mark.slow  # a few seconds of lock-step: the fast tier stays under two minutes
 def test_two_pursuers_head_on_in_a_corridor_give_way(tmp_path: Path) -> None:
     """In a 2 m corridor there is no room for the cycle: one steps aside and waits."""
     walls = [(0.0, 3.0, 16.0, 3.0), (0.0, 5.0, 16.0, 5.0)]
@@ -210,6 +213,7 @@ def test_three_pursuers_meeting_in_the_middle_pass_without_contact(tmp_path: Pat
     assert game.world.robot_robot_collisions == 0 and game.world.min_pursuer_separation_m > 0.6
 
 
+@pytest.mark.slow  # a few seconds of lock-step: the fast tier stays under two minutes
 def test_pursuer_passes_a_parked_one_in_a_corridor(tmp_path: Path) -> None:
     """A pursuer parked in the middle of a 2.4 m corridor (its target is where it stands): the
     other gets past it to the far end, with no contact, no wall stall and no deadlock."""
