@@ -131,6 +131,8 @@ def _own_state(state: AgentState, now: float) -> RobotState:
     assert state.pose is not None
     nav = state.nav
     avoiding = nav.avoidance.obstacle if nav.avoidance is not None else None
+    if avoiding is not None and avoiding.role is Role.OBJECT:
+        avoiding = None  # a tracked body is this robot's own business: the protocol names robots only
     return RobotState(
         state.ctx.me, now, state.pose, state.v_mps, state.w_radps, state.phase.value, nav.goal, avoiding
     )

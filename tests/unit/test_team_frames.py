@@ -183,3 +183,21 @@ def test_known_starts_change_nothing() -> None:
     s, _ = fold.fold_messages(s, (st,), 1.0, [])
     assert s.peers.states[P2] == st and not s.frames.held_states
     assert tf.tag(st, None) is st
+
+
+def test_a_pursuer_going_round_a_tracked_body_still_publishes_a_valid_state() -> None:
+    """Avoiding a walker (a tracked object, not a robot) must not make the robot's own state
+    one the protocol refuses: its teammates would drop every state and lose it (heartbeat)."""
+    from agent.core.step import _own_state
+    from agent.navigation.limit_cycle import Avoidance
+    from agent.protocol.messages import check_plausible
+
+    s = _pursuer(P1)
+    s = replace(s, pose=Pose2(1.0, 1.0, 0.0))
+    walker = RobotId(Role.OBJECT, 7)
+    s = replace(s, nav=replace(s.nav, avoidance=Avoidance(walker, (2.0, 1.0), 1, 0.5, 0.0)))
+    st = _own_state(s, 3.0)
+    assert st.avoiding is None
+    assert check_plausible(st) is st
+    s = replace(s, nav=replace(s.nav, avoidance=Avoidance(P2, (2.0, 1.0), 1, 0.5, 0.0)))
+    assert _own_state(s, 3.0).avoiding == P2  # a robot is still named (the dynamic role rule)
