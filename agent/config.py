@@ -57,7 +57,7 @@ SIM_BASES = ("sim", "p2os")  # simulated base driver, or the real P2OS driver on
 SIM_LASERS = ("sim", "mobilesim", "sick")  # simulated, MobileSim's laser over P2OS, emulated SICK LMS
 EVADER_SENSING = ("laser", "team")  # the evader's own laser tracks, or the pursuers' shared states
 # unknown starts: how a pursuer finds a teammate's frame (its own evidence; heard links count too)
-FRAME_SOURCES = ("map+rendezvous", "map", "rendezvous")
+FRAME_SOURCES = ("map", "map+rendezvous", "rendezvous")
 SIM_DETECTORS = ("oracle", "camera")  # the world's detector model, or rendered images + marker detection
 MULTI_POLICIES = ("assign", "union")  # several evaders: Hungarian assignment, or the policy on the union
 # What the drivers accept (agent.drivers.sick_lms / ptz_camera; tests/drivers/test_robot_config.py checks
@@ -130,9 +130,11 @@ class GameConfig:
     # pursuer in its own frame, and the team's frames are found by map registration and
     # rendezvous before maps, poses and sightings are shared (agent.coordination.team_frames)
     unknown_starts: bool = False
-    # unknown starts: the evidence a pursuer links frames by: map registration, rendezvous
-    # (seeing the teammate move), or both (the default)
-    frame_sources: str = "map+rendezvous"
+    # unknown starts: the evidence a pursuer links frames by: map registration (the default),
+    # rendezvous (seeing the teammate move), or both. Map registration alone: among walking
+    # people a rendezvous fit was once wrong by 7 m (corridor seed 1, 10 people), and a wrong
+    # merge is far worse than a late one; without people "map" linked as early and as well
+    frame_sources: str = "map"
     # several evaders (issue 18): how many (evader/0..n-1), and each one's marker hue (OpenCV
     # hue 0-179, the band +-marker_hue_band around it; evader k wears marker_hues[k]). Yellow
     # first (the paper's marker), then hues apart from it, the posters' oranges and the
