@@ -144,12 +144,10 @@ def _inliers(a: NDArray[np.float64], h: NDArray[np.float64], cfg: RendezvousConf
 
 def _support(a: NDArray[np.float64], mask: NDArray[np.bool_]) -> NDArray[np.int64]:
     """Inliers counted once per scan stamp (a stamp's teammate is one body at most)."""
-    stamps = a[:, 0]
-    _, first = np.unique(stamps, return_inverse=True)
-    out = np.zeros(len(mask), dtype=np.int64)
-    for k in range(len(mask)):
-        out[k] = len(np.unique(first[mask[k]]))
-    return out
+    order = np.argsort(a[:, 0], kind="stable")
+    _, starts = np.unique(a[order, 0], return_index=True)  # each stamp's first column, in order
+    per_stamp = np.logical_or.reduceat(mask[:, order], starts, axis=1)
+    return per_stamp.sum(axis=1).astype(np.int64)
 
 
 def links(evidence: Evidence, cfg: RendezvousConfig = DEFAULT_RENDEZVOUS) -> list[Found]:
